@@ -1,0 +1,225 @@
+"""Open the CAN bus the way python-can users expect, and fail with an error that says what to do.
+
+Configuration follows python-can: explicit ``-i/--interface``, ``-c/--channel`` and
+``-b/--bitrate`` flags win, then python-can's own sources (``can.rc``, ``CAN_INTERFACE`` /
+``CAN_CHANNEL`` / ``CAN_BITRATE``, ``~/.canrc`` ...). With nothing configured the default is
+``socketcan`` on ``vcan0``. The resolved bus is returned in :class:`BusConfig` so every command
+prints what it opened before it sends anything.
+
+Machines without kernel CAN (macOS, Windows, containers, CI) use a python-can-remote hub:
+``ecoshift hub`` in one terminal, then ``-i remote -c ws://127.0.0.1:PORT/`` everywhere else.
+The remote transport raises ``WebsocketClosed``, ``BrokenPipeError`` or
+``ConnectionRefusedError``, which are not ``can.CanError``; :class:`CanPort` maps them and
+python-can's own errors to one :class:`BusError`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import socket
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+DEFAULT_INTERFACE = "socketcan"
+DEFAULT_CHANNEL = "vcan0"
+
+VCAN_HINT = "sudo ip link add dev vcan0 type vcan && sudo ip link set up vcan0"
+HUB_HINT = "ecoshift hub   (then pass -i remote -c ws://127.0.0.1:54701/)"
+
+
+class BusError(RuntimeError):
+    """The bus failed (send/receive/transport). Raised instead of the backend's own types."""
+
+
+class BusUnavailableError(BusError):
+    """No bus could be opened; the message says what is missing and what to run."""
+
+
+def _transport_errors() -> tuple[type[BaseException], ...]:
+    errors: list[type[BaseException]] = [can.CanError, OSError, EOFError]
+    try:
+        from can_remote.protocol import RemoteError
+        from can_remote.websocket import WebsocketClosed
+
+        errors += [WebsocketClosed, RemoteError]
+    except ImportError:  # python-can-remote is a dependency, but keep the module importable
+        pass
+    return tuple(errors)
+
+
+#: Everything a bus backend may raise for a broken transport (BrokenPipeError,
+#: ConnectionRefusedError and ConnectionResetError are OSErrors).
+TRANSPORT_ERRORS = _transport_errors()
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """The resolved bus: what was opened, for the start-up line and run summaries."""
+
+    interface: str
+    channel: Any
+    bitrate: int | None
+    extra: dict
+
+    def describe(self) -> str:
+        rate = f" at {self.bitrate} bit/s" if self.bitrate else ""
+        return f"{self.interface}:{self.channel}{rate}"
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """The python-can tools' bus flags, with the same names."""
+    g = parser.add_argument_group("CAN bus (python-can configuration applies when omitted)")
+    g.add_argument(
+        "-i",
+        "--interface",
+        help=f"python-can interface, e.g. socketcan, virtual, remote (default {DEFAULT_INTERFACE})",
+    )
+    g.add_argument(
+        "-c",
+        "--channel",
+        help=f"channel, e.g. vcan0 or ws://127.0.0.1:54701/ (default {DEFAULT_CHANNEL})",
+    )
+    g.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s (hardware interfaces)")
+
+
+def resolve_config(
+    interface: str | None = None, channel: Any = None, bitrate: int | None = None, **extra: Any
+) -> BusConfig:
+    """Merge explicit arguments over python-can's configuration, then apply our default."""
+    given: dict[str, Any] = {k: v for k, v in extra.items() if v is not None}
+    if interface:
+        given["interface"] = interface
+    if channel is not None:
+        given["channel"] = channel
+    if bitrate:
+        given["bitrate"] = bitrate
+    try:
+        cfg = dict(can.util.load_config(config=given))
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusUnavailableError(f"unknown CAN interface {interface!r}: {exc}") from exc
+    iface = cfg.pop("interface", None) or DEFAULT_INTERFACE
+    chan = cfg.pop("channel", None)
+    if chan is None and iface == DEFAULT_INTERFACE:
+        chan = DEFAULT_CHANNEL
+    rate = cfg.pop("bitrate", None)
+    return BusConfig(iface, chan, rate, cfg)
+
+
+def _unavailable_message(cfg: BusConfig, exc: BaseException) -> str:
+    if cfg.interface == "socketcan":
+        if not hasattr(socket, "AF_CAN"):
+            what = "this system has no SocketCAN (no AF_CAN socket family)"
+        else:
+            what = f"the SocketCAN interface {cfg.channel!r} does not exist or is down"
+        return (
+            f"cannot open CAN bus {cfg.describe()}: {what} ({exc}).\n"
+            f"  On Linux create a virtual bus:  {VCAN_HINT}\n"
+            f"  Without kernel CAN, start a hub: {HUB_HINT}"
+        )
+    if cfg.interface == "remote":
+        return (
+            f"cannot reach the CAN hub at {cfg.channel} ({exc}).\n"
+            f"  Start one with: ecoshift hub --port PORT   (it listens on 127.0.0.1 only)"
+        )
+    return f"cannot open CAN bus {cfg.describe()}: {exc}"
+
+
+def open_bus(
+    interface: str | None = None,
+    channel: Any = None,
+    bitrate: int | None = None,
+    *,
+    receive_own_messages: bool = False,
+    can_filters: list[dict] | None = None,
+    **extra: Any,
+) -> CanPort:
+    """Open the bus and wrap it in a :class:`CanPort`."""
+    cfg = resolve_config(interface, channel, bitrate, **extra)
+    kwargs: dict[str, Any] = dict(cfg.extra)
+    if cfg.bitrate:
+        kwargs["bitrate"] = cfg.bitrate
+    if receive_own_messages:
+        kwargs["receive_own_messages"] = True
+    if can_filters is not None:
+        kwargs["can_filters"] = can_filters
+    try:
+        bus = can.Bus(interface=cfg.interface, channel=cfg.channel, **kwargs)
+    except can.CanInterfaceNotImplementedError as exc:
+        raise BusUnavailableError(_unavailable_message(cfg, exc)) from exc
+    except TRANSPORT_ERRORS as exc:
+        raise BusUnavailableError(_unavailable_message(cfg, exc)) from exc
+    return CanPort(bus, cfg)
+
+
+class CanPort:
+    """A python-can bus whose failures all surface as :class:`BusError`.
+
+    ``send`` never queues a stale command: it uses a zero timeout by default and raises on
+    failure, so the caller (the controller's supervisor) decides what a failed send means.
+    """
+
+    def __init__(self, bus: can.BusABC, config: BusConfig):
+        self.bus = bus
+        self.config = config
+        self.sent = 0
+        self.received = 0
+
+    def send(self, msg: can.Message, timeout: float | None = 0.0) -> None:
+        try:
+            self.bus.send(msg, timeout=timeout)
+        except TRANSPORT_ERRORS as exc:
+            raise BusError(f"send failed on {self.config.describe()}: {exc!r}") from exc
+        self.sent += 1
+
+    def send_frame(self, can_id: int, data: bytes, timestamp: float = 0.0) -> None:
+        self.send(
+            can.Message(arbitration_id=can_id, data=data, is_extended_id=True, timestamp=timestamp)
+        )
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        try:
+            msg = self.bus.recv(timeout)
+        except TRANSPORT_ERRORS as exc:
+            raise BusError(f"receive failed on {self.config.describe()}: {exc!r}") from exc
+        if msg is not None:
+            self.received += 1
+        return msg
+
+    def set_filters(self, filters: list[dict] | None) -> None:
+        self.bus.set_filters(filters)
+
+    def shutdown(self) -> None:
+        try:
+            self.bus.shutdown()
+        except TRANSPORT_ERRORS:
+            pass  # the transport is already gone; nothing left to release
+
+    def __enter__(self) -> CanPort:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    def __repr__(self) -> str:
+        return f"CanPort({self.config.describe()})"
+
+
+def socketcan_available(channel: str = DEFAULT_CHANNEL) -> tuple[bool, str]:
+    """Whether an AF_CAN raw socket opens and ``channel`` exists (for skipping tests)."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "no AF_CAN socket family on this system"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as exc:
+        return False, f"AF_CAN raw socket does not open: {exc}"
+    try:
+        s.bind((channel,))
+    except OSError as exc:
+        reason = "does not exist" if exc.errno in (errno.ENODEV, errno.ENXIO) else str(exc)
+        return False, f"SocketCAN interface {channel} {reason}"
+    finally:
+        s.close()
+    return True, ""

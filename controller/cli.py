@@ -1,0 +1,86 @@
+"""The ``ecoshift`` command: one explicit table of subcommands, each imported only when run.
+
+Each entry names a ``module:function`` taking ``argv`` and returning an exit code, so a missing
+optional dependency (torch for ``train``) breaks only the command that needs it, and
+``ecoshift --help`` never imports plant_sim or training. ``--debug`` shows tracebacks; otherwise
+a known error ends the command with one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+#: name -> (module:function, one-line help). Order is the order ``--help`` lists them.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": (
+        "controller.frames_demo:main",
+        "start a hub, exchange and decode a set of J1939 frames",
+    ),
+    "hub": ("controller.hub:main", "host a virtual CAN bus on 127.0.0.1 (python-can-remote)"),
+    "dbc": (
+        "controller.dbc_info:main",
+        "list the DBC's messages with J1939 IDs, rates and timeouts",
+    ),
+}
+
+_OPTIONAL = {"torch": "pip install 'ecoshift[train]'  (CPU: pip install torch==2.13.0)"}
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = [
+        "usage: ecoshift [--debug] COMMAND [ARGS...]",
+        "",
+        "Eco-driving powertrain control on CAN: plant simulator, controller, training, logs.",
+        "",
+        "commands:",
+    ]
+    lines += [f"  {n:<{width}}  {h}" for n, (_, h) in COMMANDS.items()]
+    lines += ["", "Run 'ecoshift COMMAND --help' for a command's options."]
+    return "\n".join(lines)
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from controller.bus import BusError
+    from controller.codec import CodecError
+    from controller.layout import LayoutError
+
+    return (BusError, CodecError, LayoutError, FileNotFoundError, PermissionError, ValueError)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"ecoshift: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    target, _ = COMMANDS[name]
+    module_name, func_name = target.split(":")
+    try:
+        func = getattr(importlib.import_module(module_name), func_name)
+    except ModuleNotFoundError as exc:
+        hint = _OPTIONAL.get((exc.name or "").split(".")[0])
+        if hint is None or debug:
+            raise
+        print(f"ecoshift {name}: needs {exc.name}: {hint}", file=sys.stderr)
+        return 2
+    try:
+        return int(func(rest) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except _known_errors() as exc:
+        if debug:
+            raise
+        print(f"ecoshift {name}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,146 @@
+"""J1939 identifier arithmetic and the value conventions every decoder must apply.
+
+Pure functions, no DBC needed, so they can be tested on their own and shared by the hot-path
+codec (``controller.codec``) and the vectorised log decoder.
+
+Identifier layout (J1939-21, 29 bits): priority (3) | EDP (1) | DP (1) | PF (8) | PS (8) | SA (8).
+For PDU1 (PF < 240) the PS byte is a destination address and is not part of the PGN.
+"""
+
+from __future__ import annotations
+
+import enum
+
+#: Preferred source addresses used on the ecoshift bus (J1939 table B2).
+SA_ENGINE = 0x00
+SA_TRANSMISSION = 0x03
+SA_BRAKES = 0x0B
+SA_CAB = 0x17
+SA_CONTROLLER = 0x27
+SA_GLOBAL = 0xFF
+
+#: Mask that keeps EDP, DP, PF, PS and SA: the key for "PGN + source address" matching.
+PRIORITY_FREE_MASK = 0x03FFFFFF
+
+
+class Status(enum.IntEnum):
+    """Classification of one raw field value (J1939-71 ranges, docs/can.md)."""
+
+    VALID = 0
+    NOT_AVAILABLE = 1
+    ERROR = 2
+    RESERVED = 3
+    SPECIFIC = 4  # parameter-specific indicator (0xFB..) with no meaning in the value table
+
+
+def frame_id(priority: int, pgn: int, source_address: int, destination: int = SA_GLOBAL) -> int:
+    """Build a 29-bit CAN ID. For PDU1 PGNs the destination goes into the PS byte."""
+    if not 0 <= priority <= 7:
+        raise ValueError(f"priority {priority} outside 0..7")
+    if not 0 <= pgn <= 0x3FFFF:
+        raise ValueError(f"PGN {pgn} outside 0..0x3FFFF")
+    if not 0 <= source_address <= 0xFF or not 0 <= destination <= 0xFF:
+        raise ValueError(f"address out of range: SA {source_address}, DA {destination}")
+    pf = (pgn >> 8) & 0xFF
+    if pf < 240:
+        pgn = (pgn & 0x3FF00) | destination
+    return (priority << 26) | (pgn << 8) | source_address
+
+
+def pgn_of(can_id: int) -> int:
+    """The PGN of a 29-bit ID (PS zeroed for PDU1, where it is a destination address)."""
+    pgn = (can_id >> 8) & 0x3FFFF
+    if ((pgn >> 8) & 0xFF) < 240:
+        pgn &= 0x3FF00
+    return pgn
+
+
+def source_address(can_id: int) -> int:
+    return can_id & 0xFF
+
+
+def destination_address(can_id: int) -> int | None:
+    """DA of a PDU1 frame, None for PDU2 (broadcast)."""
+    return (can_id >> 8) & 0xFF if ((can_id >> 16) & 0xFF) < 240 else None
+
+
+def priority_of(can_id: int) -> int:
+    return (can_id >> 26) & 0x7
+
+
+def pgn_key(can_id: int) -> int:
+    """Matching key that ignores priority and source address (and the DA of PDU1 frames)."""
+    return (can_id & 0x03FFFF00) if ((can_id >> 16) & 0xFF) >= 240 else (can_id & 0x03FF0000)
+
+
+def max_valid_raw(length: int) -> int:
+    """Largest raw value that is data, for an unsigned J1939 field of ``length`` bits.
+
+    n >= 8: the indicator lives in the most significant byte (0x00-0xFA data); 2 <= n < 8:
+    all ones is "not available" and all ones but the LSB is "error"; a 1-bit field is all data.
+    """
+    if length >= 8:
+        return (0xFB << (length - 8)) - 1
+    if length >= 2:
+        return (1 << length) - 3
+    return 1
+
+
+def classify_raw(raw: int, length: int) -> Status:
+    """Classify an unsigned raw value with the generic J1939 rule (no value table)."""
+    if raw <= max_valid_raw(length):
+        return Status.VALID
+    if length >= 8:
+        top = raw >> (length - 8)
+        if top == 0xFF:
+            return Status.NOT_AVAILABLE
+        if top == 0xFE:
+            return Status.ERROR
+        if top == 0xFB:
+            return Status.SPECIFIC
+        return Status.RESERVED
+    return Status.NOT_AVAILABLE if raw == (1 << length) - 1 else Status.ERROR
+
+
+#: Value-table names that mean "no value" rather than a named parameter-specific value.
+CHOICE_STATUS = {
+    "notavailable": Status.NOT_AVAILABLE,
+    "takenoaction": Status.NOT_AVAILABLE,
+    "dontcare": Status.NOT_AVAILABLE,
+    "notdefined": Status.RESERVED,
+    "error": Status.ERROR,
+    "reserved": Status.RESERVED,
+}
+
+
+def classify_choice(name: str) -> Status:
+    """A raw value named in the value table: VALID unless its name says it is not data."""
+    return CHOICE_STATUS.get(name.replace("_", "").replace(" ", "").lower(), Status.VALID)
+
+
+# --- counter / checksum folds (TSC1 SPN 4206/4207, XBR SPN 3189/3188) -------------------------
+
+
+def checksum_sum(can_id: int, data: bytes | bytearray, counter: int) -> int:
+    """Sum of bytes 1-7, the counter nibble and the four bytes of the 29-bit ID."""
+    return (
+        sum(data[:7])
+        + (counter & 0x0F)
+        + (can_id & 0xFF)
+        + ((can_id >> 8) & 0xFF)
+        + ((can_id >> 16) & 0xFF)
+        + ((can_id >> 24) & 0xFF)
+    )
+
+
+def fold_da2018(total: int) -> int:
+    """J1939 DA 2018 SPN 4207 fold: a 3-bit result in the 4-bit field."""
+    return (((total >> 6) & 0x03) + (total >> 3) + total) & 0x07
+
+
+def fold_nibble(total: int) -> int:
+    """XBR-style nibble fold, used for TSC1 too by several public implementations."""
+    return ((total >> 4) + total) & 0x0F
+
+
+FOLDS = {"da2018": fold_da2018, "nibble": fold_nibble}
