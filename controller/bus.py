@@ -39,7 +39,8 @@ class BusUnavailableError(BusError):
 
 
 def _transport_errors() -> tuple[type[BaseException], ...]:
-    errors: list[type[BaseException]] = [can.CanError, OSError, EOFError]
+    # ValueError: the remote client selects on its socket after the hub closed it (fd -1)
+    errors: list[type[BaseException]] = [can.CanError, OSError, EOFError, ValueError]
     try:
         from can_remote.protocol import RemoteError
         from can_remote.websocket import WebsocketClosed
@@ -99,7 +100,10 @@ def resolve_config(
     try:
         cfg = dict(can.util.load_config(config=given))
     except can.CanInterfaceNotImplementedError as exc:
-        raise BusUnavailableError(f"unknown CAN interface {interface!r}: {exc}") from exc
+        if "interface" in given:
+            raise BusUnavailableError(f"unknown CAN interface {interface!r}: {exc}") from exc
+        # nothing configured anywhere: python-can refuses "None", we default to socketcan
+        cfg = dict(can.util.load_config(config={**given, "interface": DEFAULT_INTERFACE}))
     iface = cfg.pop("interface", None) or DEFAULT_INTERFACE
     chan = cfg.pop("channel", None)
     if chan is None and iface == DEFAULT_INTERFACE:
@@ -195,7 +199,8 @@ class CanPort:
         try:
             self.bus.shutdown()
         except TRANSPORT_ERRORS:
-            pass  # the transport is already gone; nothing left to release
+            # the transport is already gone; mark it so python-can's __del__ does not retry
+            self.bus._is_shutdown = True
 
     def __enter__(self) -> CanPort:
         return self

@@ -188,19 +188,18 @@ def _gen_decoder(m: MessageLayout, raw_only: bool = False) -> str:
 
 
 def _phys_expr(s: SignalLayout, r: str) -> str:
-    """The same arithmetic as cantools' conversions, so values compare equal."""
-    if s.scale == 1 and s.offset == 0:
-        return r
-    return f"{r} * {_fmt(s.scale)} + {_fmt(s.offset)}"
+    """cantools' ``raw * scale + offset``, exact no-op terms (``* 1``, ``+ 0``) left out."""
+    expr = r if s.scale == 1 else f"{r} * {_fmt(s.scale)}"
+    if s.offset == 0:
+        # int * int stays int in cantools too; an int scale of 1 with offset 0 is the raw value
+        return expr if s.scale != 1 or isinstance(s.scale, int) else f"{r} * 1.0"
+    return f"{expr} + {_fmt(s.offset)}"
 
 
 def _raw_expr(s: SignalLayout, x: str) -> str:
-    """cantools' scaled_to_raw: ``round((value - offset) / scale)``, masked if signed."""
-    raw = (
-        f"round({x})"
-        if s.scale == 1 and s.offset == 0
-        else (f"round(({x} - {_fmt(s.offset)}) / {_fmt(s.scale)})")
-    )
+    """cantools' ``round((value - offset) / scale)``, no-op terms left out; masked if signed."""
+    num = x if s.offset == 0 else f"({x} - {_fmt(s.offset)})"
+    raw = f"round({num})" if s.scale == 1 else f"round({num} / {_fmt(s.scale)})"
     return f"({raw} & {s.mask})" if s.signed else raw
 
 
@@ -256,7 +255,7 @@ def _gen_encoder(m: MessageLayout) -> str:
             ]
         else:
             slow.append(f"    if {x} is None:")
-        if s.j1939:
+        if m.j1939:  # J1939 sends all ones for "not available" / "no request"
             slow.append(f"        r{i} = {s.not_available_raw}")
         else:
             slow.append(f"        raise CodecError('{m.name}.{s.name}: a value is required')")
@@ -384,6 +383,7 @@ class Codec:
                 self._j1939[key] = cm
             else:
                 self._exact[(lay.frame_id, lay.is_extended)] = cm
+        self._sa_rule = match == "pgn+sa"
         self.stats = CodecStats(self.messages)
         self.last_reject: str | None = None
 
@@ -436,7 +436,10 @@ class Codec:
         self, can_id: int, data: bytes | bytearray, is_extended: bool = True
     ) -> Decoded | None:
         """Decode one frame; ``None`` (counted, reason in ``last_reject``) if it is not ours."""
-        cm = self.lookup(can_id, is_extended)
+        if self._sa_rule and is_extended:
+            cm = self._j1939.get(can_id & 0x03FFFFFF) or self._exact.get((can_id, True))
+        else:
+            cm = self.lookup(can_id, is_extended)
         if cm is None:
             self.stats.unknown_ids[can_id] += 1
             self.last_reject = Reject.UNKNOWN_ID

@@ -46,6 +46,12 @@ class Hub:
         self._server.serve_forever()
 
     def stop(self) -> None:
+        """Stop serving and close every client connection (clients then see the bus go away)."""
+        for client in list(self._server.clients):
+            try:
+                client.terminate("hub stopped")
+            except OSError:
+                pass  # that client's socket is already gone
         self._server.shutdown()
         self._server.server_close()
         if self._thread is not None:
