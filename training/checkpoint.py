@@ -1,0 +1,99 @@
+"""Checkpoint files: the learner, optionally the replay, and the run's export metadata.
+
+File layout (``torch.save``; load with ``torch.load(weights_only=True)``, no pickled code)::
+
+    {
+      "format": "ecoshift.checkpoint/1",
+      "learner": Learner.state_dict(),
+      "replay":  SequenceReplay.state_dict() with arrays as tensors, or None,
+      "run":     dict of plain values the training loop records, or {}
+    }
+
+``run`` is free-form for the training loop, but ``ecoshift export`` reads these keys from it as
+defaults for its flags (see :mod:`training.export`): ``torque_scale_nm``, ``control_period_s``,
+``dbc_sha256``, ``gear_ratios``, ``final_drive``, ``reward_weights``, ``reward_set``,
+``command``, ``seed``, ``git_commit``, ``wall_time_s``, ``preset``, ``training_cycles``,
+``training_cycle_names``.
+
+Writes are atomic (temporary file + rename), so a crash mid-save leaves the previous file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from training.learner import Learner
+from training.replay import SequenceReplay
+
+__all__ = ["load_checkpoint", "restore_replay", "save_checkpoint"]
+
+FORMAT = "ecoshift.checkpoint/1"
+
+
+def _replay_to_tensors(state: dict[str, Any]) -> dict[str, Any]:
+    out = dict(state)
+    out["written"] = torch.from_numpy(state["written"].copy())
+    out["data"] = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in state["data"].items()}
+    return out
+
+
+def _replay_from_tensors(state: dict[str, Any]) -> dict[str, Any]:
+    out = dict(state)
+    out["written"] = state["written"].numpy()
+    out["data"] = {k: v.numpy() for k, v in state["data"].items()}
+    return out
+
+
+def save_checkpoint(
+    path: str | Path,
+    learner: Learner,
+    replay: SequenceReplay | None = None,
+    run: dict[str, Any] | None = None,
+) -> Path:
+    """Atomically write a checkpoint to ``path``; returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format": FORMAT,
+        "learner": learner.state_dict(),
+        "replay": None if replay is None else _replay_to_tensors(replay.state_dict()),
+        "run": dict(run or {}),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Read a checkpoint (weights only, CPU). Errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for corrupt files
+        raise ValueError(f"checkpoint {path} could not be read: {exc}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        fmt = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise ValueError(f"checkpoint {path}: format {fmt!r}, expected {FORMAT!r}")
+    return payload
+
+
+def restore_replay(payload: dict[str, Any], replay: SequenceReplay) -> bool:
+    """Load the checkpoint's replay into ``replay``; False if the checkpoint has none."""
+    if payload.get("replay") is None:
+        return False
+    replay.load_state_dict(_replay_from_tensors(payload["replay"]))
+    return True
