@@ -14,14 +14,21 @@ import sys
 #: name -> (module:function, one-line help). Order is the order ``--help`` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": (
-        "controller.frames_demo:main",
-        "start a hub, exchange and decode a set of J1939 frames",
+        "plant_sim.closed_loop:main",
+        "closed loop: plant + controller processes on one bus, scored against the baseline",
     ),
+    "plant": ("plant_sim.can_node:main", "the simulated truck as a CAN node (lockstep/real time)"),
+    "controller": ("controller.run:main", "controller process: ONNX policy + safety supervisor"),
+    "evaluate": ("plant_sim.evaluate:main", "evaluate controllers in process on drive cycles"),
+    "export": ("training.export:main", "write a policy file (ONNX + manifest) from a checkpoint"),
+    "decode": (
+        "controller.logdecode.cli:decode_main",
+        "decode CAN logs (candump/asc/blf/trc/csv, .gz) with a DBC to Parquet/CSV + summary",
+    ),
+    "plot": ("controller.logdecode.cli:plot_main", "plot decoded signals of a CAN log to a PNG"),
     "hub": ("controller.hub:main", "host a virtual CAN bus on 127.0.0.1 (python-can-remote)"),
-    "dbc": (
-        "controller.dbc_info:main",
-        "list the DBC's messages with J1939 IDs, rates and timeouts",
-    ),
+    "dbc": ("controller.dbc_info:main", "list the DBC's messages with J1939 IDs, rates, timeouts"),
+    "bus-demo": ("controller.frames_demo:main", "two processes exchange and decode J1939 frames"),
 }
 
 _OPTIONAL = {"torch": "pip install 'ecoshift[train]'  (CPU: pip install torch==2.13.0)"}

@@ -204,9 +204,11 @@ def _raw_expr(s: SignalLayout, x: str) -> str:
 
 
 def _bounds(s: SignalLayout) -> tuple[float, float]:
+    """DBC [min, max], widened by a few ulps: the decoded top raw value of a field may land a
+    rounding error above its DBC maximum (64255 * 0.01 - 320 = 322.55000000000007)."""
     lo = -math.inf if s.minimum is None else float(s.minimum)
     hi = math.inf if s.maximum is None else float(s.maximum)
-    return lo, hi
+    return lo - 1e-9 * max(1.0, abs(lo)), hi + 1e-9 * max(1.0, abs(hi))
 
 
 def _gen_encoder(m: MessageLayout) -> str:

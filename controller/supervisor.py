@@ -888,7 +888,8 @@ def shift_block_reason(
     Interlocks (Part B row 6): one gear at a time, forward gears only, fresh data, no shift
     while one is in process, ``shift_dwell_s`` since the last request or gear change
     (``since_last_shift_s`` None = never), predicted engine speed inside
-    [idle + margin, max - margin].
+    [idle + margin, max - margin] in the direction the shift moves it (a downshift is checked
+    against the maximum, an upshift against idle).
     """
     if direction not in (-1, 1):
         return f"shift direction {direction!r} is not -1 or +1"
@@ -906,7 +907,10 @@ def shift_block_reason(
     rpm = predicted_engine_speed_rpm(output_shaft_rpm, target, limits)
     lo = limits.idle_speed_rpm + limits.shift_rpm_margin_rpm
     hi = limits.max_engine_speed_rpm - limits.shift_rpm_margin_rpm
-    if not lo <= rpm <= hi:
+    # A downshift raises the engine speed (risk: overspeed), an upshift lowers it (risk:
+    # lugging below idle). Below idle a downshift is harmless: the clutch slips or opens, as
+    # the vehicle's own rule (controller.drivetrain.shift_feasibility) allows.
+    if (direction < 0 and rpm > hi) or (direction > 0 and rpm < lo):
         return f"engine speed in gear {target} would be {rpm:.0f} rpm, outside [{lo:g}, {hi:g}]"
     return None
 

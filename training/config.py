@@ -15,8 +15,10 @@ Retrace target, and every valid non-terminal state enters the M-step. Reading 30
 Presets
 -------
 ``paper``  Table 1 verbatim (plus documented choices for values the paper does not give).
-``cpu``    Same algorithm and constraints, a smaller batch and fewer action samples, sized so
-           that the learner's share of a training run fits well inside an hour on 2 cores.
+``cpu``    Same algorithm and constraints, a smaller batch (32 windows x 16 states = 512 states
+           per update) and M = 20 action samples, sized so that a whole training run (warm
+           start, 6 ftp_hudds cycles = 11k updates, per-cycle evaluations) takes under an hour
+           on 2 cores - with the reward-A and reward-B runs side by side, one core each.
            See :data:`CPU_PRESET_RATIONALE` for the timings it was sized from.
 """
 
@@ -324,18 +326,23 @@ Measured with `python bench/learner_bench.py --updates 10 --threads T` (torch 2.
 2-core machine otherwise idle, synthetic windows):
   paper: 192 windows x 16 states = 3072 states, M=40 -> 0.84 s per update with 2 threads
          (1.2 updates/s), 1.6 s with 1 thread; 10^5 updates ~ 23 h of learner time alone.
-  cpu:   32 windows x 16 states = 512 states, M=20   -> 83 ms per update with 2 threads
-         (12 updates/s), 141 ms with 1 thread (7 updates/s).
-The 15,000-update budget is therefore ~21 min of learner time when the learner has both cores
-(simulator and learner alternating), or ~35 min with 1 learner thread while the simulator runs
-on the other core, leaving the rest of the hour for the simulator and the per-cycle
-evaluations. Do NOT run 2 torch threads while another process busies a core: OpenMP then
-stalls and the cpu preset measured 1.03 s per update (12x slower) on this machine.
+  cpu:   32 windows x 16 states = 512 states, M=20   -> 83-95 ms per update with 2 threads
+         (~11 updates/s), 141-150 ms with 1 thread (~7 updates/s).
+Inside `ecoshift train` the learner alternates with the simulator and torch's acting calls in one
+process. There 2 torch threads are a trap: interleaving them with the numba/numpy simulator
+measured 755 ms per update and 5.5 ms per act call (against 155 ms and 0.35 ms with 1 thread),
+the OpenMP pool fighting the simulator for the second core. `ecoshift train` therefore defaults
+to 1 torch thread, and the two shipped runs (reward A and B) train side by side, one core each.
+Budget of one cpu-preset run (see docs/training.md): a training cycle is one pass of 8 trucks
+over ftp_hudds = 29,350 env steps with one update every 16 -> 1,834 updates; measured ~8 min
+per cycle with both runs sharing the machine, so 6 cycles (11,004 updates) plus the warm start
+(~1.5 min) take ~50 min: under the hour on 2 cores, for both policies at once.
 The window stays 15 steps (Table 1's Retrace horizon, which sets the critic's bias/variance);
 the batch and M (acme's default of 20) shrink instead. The actor lr is raised to 1e-4 (acme's
-and tonic's order) because with 15k updates the Table 1 rate of 1e-5 barely moves the policy,
+and tonic's order) because with ~10^4 updates the Table 1 rate of 1e-5 barely moves the policy,
 while the KL bounds still cap each step. Everything else (constraints, gamma, lambda, alpha
-init, network sizes) is Table 1."""
+init, network sizes) is Table 1. ``max_learner_updates`` (15,000) is an upper bound for
+benches; the training loop's budget is ``--cycles`` x updates per cycle."""
 
 PRESETS: dict[str, TrainPreset] = {
     "paper": TrainPreset(name="paper"),

@@ -1378,3 +1378,18 @@ def test_envelope_rejects_what_the_supervisor_never_sends():
     stale = make_inputs(1.0, engine_speed_rpm=Reading(1868.0, 0.5))
     assert not command_in_envelope(Command(**active), stale, LIMITS)
     assert command_in_envelope(handback_command(Mode.FAULT), stale, LIMITS)
+
+
+def test_shift_rpm_window_is_checked_in_the_direction_the_shift_moves_the_engine():
+    """A downshift below idle is harmless (the clutch slips), an upshift above the maximum
+    lowers the speed: only overspeed blocks a downshift and only lugging blocks an upshift."""
+    from controller.supervisor import shift_block_reason
+
+    lim = Limits(shift_rpm_margin_rpm=0.0)
+    # standstill in gear 5: downshift to 4 predicts 0 rpm -> allowed; upshift to 6 -> blocked
+    assert shift_block_reason(-1, 5.0, False, 0.0, None, lim) is None
+    assert "outside" in shift_block_reason(+1, 5.0, False, 0.0, None, lim)
+    # output shaft so fast that gear 4 would overspeed: downshift blocked, upshift from 3 fine
+    shaft = 2600.0 / lim.gear_ratios[3]
+    assert "outside" in shift_block_reason(-1, 5.0, False, shaft, None, lim)
+    assert shift_block_reason(+1, 3.0, False, shaft, None, lim) is None

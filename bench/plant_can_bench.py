@@ -1,0 +1,146 @@
+"""Plant CAN node speed: a lockstep run of ``ftp_hudds`` over a hub, as a real-time factor.
+
+    python bench/plant_can_bench.py                    # ftp_hudds (~2 min on 2 cores)
+    python bench/plant_can_bench.py --cycle hudds      # shorter
+    python bench/plant_can_bench.py --log blf          # also log every frame (.blf)
+    python bench/plant_can_bench.py --json out.json    # also write the figures
+
+Runs, in one session, on one ``ecoshift hub`` process (python-can-remote on 127.0.0.1):
+
+* **anchor**: the same cycle in process (``evaluate --controller baseline``), no bus: what the
+  physics and the baseline cost on this machine right now;
+* **plant alone**: ``python -m plant_sim.can_node`` in lockstep with the plant's own baseline
+  (no controller on the bus: the node never waits). Target (issue 3): >= 50x real time;
+* **plant + echo controller**: a minimal controller process
+  (``plant_sim.scripted_controller --script echo``) answers every trigger with TSC1 / TC1 /
+  EcoStatus, so the plant waits for every period's EcoStatus as in the closed loop; the plant
+  still runs its baseline (the echo never overrides), so the metrics must equal the anchor's.
+
+The real-time factor is simulated time over the node's loop wall time (start-up and imports
+excluded), as the node reports it in its JSON. The ratio against the anchor shows what the bus
+costs; when the machine is loaded all three figures drop together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from plant_sim.evaluate import evaluate  # noqa: E402
+from plant_sim.params import PlantParams  # noqa: E402
+
+TARGET_RTF = 50.0
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
+
+
+def start_hub() -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller.cli", "hub", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=_env(),
+    )
+    line = proc.stdout.readline()
+    if not line.startswith("hub listening on "):
+        proc.kill()
+        raise SystemExit(f"hub did not start: {line!r}")
+    return proc, line.split("hub listening on ", 1)[1].strip()
+
+
+def run_plant(url: str, cycle: str, out: Path, *extra: str) -> dict:
+    cmd = [sys.executable, "-m", "plant_sim.can_node", "-i", "remote", "-c", url]
+    cmd += ["--cycle", cycle, "--json", str(out), "--no-progress", *extra]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=_env())
+    if r.returncode != 0:
+        raise SystemExit(f"plant node failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
+    return json.loads(out.read_text())
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--cycle", default="ftp_hudds")
+    p.add_argument("--log", metavar="SUFFIX", help="also log every frame, e.g. blf or asc")
+    p.add_argument("--json", type=Path, help="write the figures here")
+    args = p.parse_args(argv)
+
+    t = time.perf_counter()
+    (anchor,) = evaluate("baseline", [args.cycle], PlantParams())
+    anchor_wall = time.perf_counter() - t
+    sim_s = anchor.metrics.duration_s
+    rows = [("anchor: in process, no bus", sim_s, anchor_wall, anchor.metrics)]
+
+    hub, url = start_hub()
+    tmp = Path(tempfile.mkdtemp(prefix="plant_can_bench_"))
+    try:
+        extra = ["--log", str(tmp / f"alone.{args.log}")] if args.log else []
+        alone = run_plant(url, args.cycle, tmp / "alone.json", *extra)
+        echo = subprocess.Popen(
+            [sys.executable, "-m", "plant_sim.scripted_controller", "-i", "remote", "-c", url,
+             "--script", "echo", "--idle-exit", "2"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+        )  # fmt: skip
+        if echo.stdout.readline().strip() != "ready":
+            raise SystemExit(f"echo controller did not start: {echo.stderr.read()}")
+        extra = ["--log", str(tmp / f"echo.{args.log}")] if args.log else []
+        with_echo = run_plant(
+            url, args.cycle, tmp / "echo.json", "--wait-for-controller", "30", *extra
+        )
+        echo.communicate(timeout=60)
+    finally:
+        hub.terminate()
+        hub.wait(10)
+
+    for label, doc in (
+        ("plant alone (own baseline)", alone),
+        ("plant + echo controller", with_echo),
+    ):
+        bus = doc["bus"]
+        (entry,) = doc["cycles"].values()
+        rows.append((label, bus["sim_time_s"], bus["wall_time_s"], entry))
+
+    print(f"cycle {args.cycle}: {sim_s:.0f} s simulated, {round(sim_s / 0.1)} control periods;"
+          f" {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs"
+          + (f", logging .{args.log}" if args.log else ""))  # fmt: skip
+    print(f"{'run':<30} {'wall s':>8} {'x real time':>12} {'vs anchor':>10} {'MPG':>7}")
+    figures = {}
+    for label, sim, wall, m in rows:
+        rtf = sim / wall
+        mpg = m.mpg if hasattr(m, "mpg") else m["mpg"]
+        print(f"{label:<30} {wall:8.2f} {rtf:12.1f} {rtf / (sim_s / anchor_wall):10.3f} {mpg:7.3f}")
+        figures[label] = {"wall_s": wall, "real_time_factor": rtf}
+    rtf_alone = alone["bus"]["real_time_factor"]
+    wait = with_echo["bus"]["wait_time_s"] / with_echo["bus"]["periods"] * 1e3
+    print(f"echo round trip (burst sent -> EcoStatus received): {wait:.2f} ms per period")
+    ok = rtf_alone >= TARGET_RTF
+    print(f"target: plant alone >= {TARGET_RTF:.0f}x real time: {rtf_alone:.1f}x "
+          f"{'PASS' if ok else 'FAIL'}")  # fmt: skip
+    same = (
+        abs(with_echo["cycles"][args.cycle]["mpg"] - anchor.metrics.mpg)
+        <= 1e-9 * anchor.metrics.mpg
+    )
+    print(f"echo run metrics equal the anchor's: {same}")
+    if args.json:
+        args.json.write_text(
+            json.dumps(
+                {"cycle": args.cycle, "figures": figures, "target_rtf": TARGET_RTF}, indent=2
+            )
+        )
+    return 0 if ok and same else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,545 @@
+"""``ecoshift controller``: the controller process on the bus.
+
+It decodes the plant's frames (``controller.codec``, EC1 over BAM), runs one control cycle on
+every trigger frame (CCVS1, once per control period; ``docs/closed_loop.md``) through
+:class:`controller.pipeline.ControlPipeline` (policy → actuation split → safety supervisor),
+and sends TSC1, XBR, TC1, the behaviour frames when exploring, and EcoStatus last.
+
+Clock: ages of the inputs are measured on the *control clock*, which advances one control
+period per trigger frame. In lockstep that is simulated time; in real time the plant sends the
+trigger every period on the wall clock, so it tracks wall time. A wall-clock watchdog covers the
+case the clock cannot see, a plant that stops: no trigger for 3 periods → the supervisor gets
+stale inputs and hands back (TSC1 override disabled, TC1 take no action).
+
+Between cycles the last command is repeated at the DBC rates (TSC1 10 ms with a fresh counter,
+XBR 20 ms, TC1 50 ms), as a real engine and gearbox expect; in lockstep the plant applies what
+it received before our EcoStatus.
+
+Exit codes: 0 after the plant goes quiet (or ``--max-cycles``), 3 on bus loss or repeated send
+failures (after a hand-back attempt, with logs flushed and the summary written), 2 on usage errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+from controller import j1939
+from controller import supervisor as sv
+from controller.bus import BusError, add_bus_arguments, open_bus
+from controller.codec import Codec
+from controller.pipeline import BaselinePolicy, ControlPipeline, Readings, paper_limits
+from controller.policy import OnnxPolicy, PolicyError
+from controller.tp import BamReassembler
+
+TRIGGER = "CCVS1"
+PLANT_MESSAGES = (
+    "EEC1",
+    "EEC2",
+    "EEC3",
+    "EBC1",
+    "CCVS1",
+    "ETC1",
+    "ETC2",
+    "LFE1",
+    "ACCS",
+    "SSI",
+    "EcoSwitches",
+)
+LATENCY_BINS_US = (50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
+GEAR_NAMES = {
+    sv.GearRequest.UPSHIFT_1: "Upshift1",
+    sv.GearRequest.DOWNSHIFT_1: "Downshift1",
+    sv.GearRequest.HOLD: "HoldCurrentGear",
+    sv.GearRequest.TAKE_NO_ACTION: "TakeNoAction",
+}
+_STATUS = {
+    j1939.Status.VALID: sv.SignalStatus.VALID,
+    j1939.Status.NOT_AVAILABLE: sv.SignalStatus.NOT_AVAILABLE,
+    j1939.Status.ERROR: sv.SignalStatus.ERROR,
+}
+
+
+def can_filters(codec: Codec) -> list[dict]:
+    """Acceptance filters: the plant's messages (PGN + SA, any priority), BAM, and anything
+    carrying our own source address (to detect an address conflict)."""
+    out = []
+    for name in (*PLANT_MESSAGES, "TP_CM", "TP_DT"):
+        fid = codec[name].frame_id
+        out.append({"can_id": fid & 0x03FFFFFF, "can_mask": 0x03FFFFFF, "extended": True})
+    out.append({"can_id": j1939.SA_CONTROLLER, "can_mask": 0xFF, "extended": True})
+    return out
+
+
+class BusInputs:
+    """Latest decoded value of every plant message, stamped on the control clock."""
+
+    def __init__(self, codec: Codec):
+        self.codec = codec
+        self.latest: dict[str, object] = {}
+        self.stamp: dict[str, float] = {}
+        self.reference_torque_nm: float | None = None
+        self.bam = BamReassembler()
+        self.foreign_sa_frames = 0
+        self.frames = 0
+
+    def ingest(self, msg: can.Message, stamp_s: float) -> str | None:
+        """Decode one received frame; returns its message name if it decoded."""
+        self.frames += 1
+        can_id, data = msg.arbitration_id, bytes(msg.data)
+        if msg.is_extended_id and (can_id & 0xFF) == j1939.SA_CONTROLLER:
+            self.foreign_sa_frames += 1  # we never receive our own frames: someone else uses 0x27
+            return None
+        if msg.is_extended_id and BamReassembler.is_tp(can_id):
+            done = self.bam.feed(can_id, data, stamp_s)
+            if done is None:
+                return None
+            pgn, sa, payload = done
+            if pgn != 0xFEE3 or sa != j1939.SA_ENGINE:
+                return None
+            can_id, data = self.codec["EC1"].frame_id, payload
+        d = self.codec.decode(can_id, data, msg.is_extended_id)
+        if d is None:
+            return None
+        self.latest[d.name] = d
+        self.stamp[d.name] = stamp_s
+        if d.name == "EC1" and d["EngReferenceTorque"]:
+            self.reference_torque_nm = float(d["EngReferenceTorque"])
+        return d.name
+
+    def reading(self, now_s: float, message: str, signal: str, scale: float = 1.0, extra=None):
+        d = self.latest.get(message)
+        if d is None:
+            return sv.Reading(math.nan, math.inf, sv.SignalStatus.NOT_AVAILABLE)
+        age = max(0.0, now_s - self.stamp[message])
+        v = d[signal]
+        if v is None:
+            st = _STATUS.get(d.status_of(signal), sv.SignalStatus.IMPLAUSIBLE)
+            return sv.Reading(math.nan, age, st)
+        v = float(v)
+        if extra is not None:
+            fx = d[extra]
+            v += float(fx) if fx is not None else 0.0
+        return sv.Reading(v * scale, age)
+
+    def frame_health(self) -> dict:
+        st = self.codec.stats
+        out = {}
+        for pgn in sv.Pgn:
+            cm = self.codec.messages.get(pgn.name)
+            if cm is None:
+                continue
+            out[pgn] = sv.FrameHealth(
+                good_frames=cm.decoded_count,
+                wrong_dlc_frames=st.bad_length[pgn.name],
+                bad_counter_frames=st.bad_counter[pgn.name],
+                bad_checksum_frames=st.bad_checksum[pgn.name],
+            )
+        return out
+
+    def readings(self, now_s: float, send_failed: bool = False, bus_lost: bool = False) -> Readings:
+        r = self.reading
+        sw = self.latest.get("EcoSwitches")
+        eco = bool(sw is not None and sw["EcoAssistEnableSwitch"] == 1)
+        maxav = r(now_s, "EEC2", "ActMaxAvailEngPercentTorque")
+        return Readings(
+            now_s=now_s,
+            vehicle_speed_kph=r(now_s, "CCVS1", "WheelBasedVehicleSpeed"),
+            accel_mps2=r(now_s, "ACCS", "LongitudinalAcceleration"),
+            accel_pedal_pct=r(now_s, "EEC2", "AccelPedalPos1"),
+            brake_pedal_pct=r(now_s, "EBC1", "BrakePedalPos"),
+            brake_switch=r(now_s, "CCVS1", "BrakeSwitch"),
+            engine_speed_rpm=r(now_s, "EEC1", "EngSpeed"),
+            driver_demand_pct=r(now_s, "EEC1", "DriversDemandEngPercentTorque"),
+            actual_torque_pct=r(
+                now_s, "EEC1", "ActualEngPercentTorque", extra="ActualEngPercentTorqueFract"
+            ),
+            friction_pct=r(now_s, "EEC3", "NominalFrictionPercentTorque"),
+            current_gear=r(now_s, "ETC2", "TransCurrentGear"),
+            selected_gear=r(now_s, "ETC2", "TransSelectedGear"),
+            shift_in_process=r(now_s, "ETC1", "TransShiftInProcess"),
+            output_shaft_speed_rpm=r(now_s, "ETC1", "TransOutputShaftSpeed"),
+            driveline_engaged=r(now_s, "ETC1", "TransDrivelineEngaged"),
+            clutch_slip_pct=r(now_s, "ETC1", "PercentClutchSlip"),
+            grade_rad=r(now_s, "SSI", "PitchAngle", scale=math.pi / 180.0),
+            reference_torque_nm=self.reference_torque_nm,
+            eco_enable=eco,
+            max_available_pct=None if maxav.status is not sv.SignalStatus.VALID else maxav,
+            frame_health=self.frame_health(),
+            foreign_sa_frame=self.foreign_sa_frames > 0,
+            send_failed=send_failed,
+            bus_lost=bus_lost,
+        )
+
+
+class CommandEncoder:
+    """Supervisor commands → TSC1 / XBR / TC1 / EcoStatus / behaviour frames (with counters)."""
+
+    def __init__(self, codec: Codec, policy_id: int):
+        self.codec = codec
+        self.policy_id = policy_id & 0xFFFFFFFF
+        self.tsc1_counter = 0
+        self.xbr_counter = 0
+        self.heartbeat = 0
+        self.step = 0
+
+    def tsc1(self, cmd: sv.Command) -> tuple[int, bytes]:
+        if (
+            cmd.override_mode is sv.OverrideMode.TORQUE_CONTROL
+            and cmd.engine_torque_pct is not None
+        ):
+            pct = min(max(cmd.engine_torque_pct, -125.0), 125.0)
+            whole = math.floor(pct)
+            values = {
+                "EngOverrideCtrlMode": "TorqueControl",
+                "EngRqedTorque_TorqueLimit": whole,
+                "EngRqedTorqueHighResolution": min(0.875, round((pct - whole) / 0.125) * 0.125),
+            }
+        else:
+            values = {"EngOverrideCtrlMode": "OverrideDisabled"}
+        values.update(
+            EngRqedSpeedCtrlConditions=0,
+            OverrideCtrlModePriority="LowPriority",
+            TSC1TransmissionRate="StandardRate10ms",
+            TSC1ControlPurpose="P32TemporaryPowerTrainControl",
+        )
+        data = self.codec.encode("TSC1", values, counter=self.tsc1_counter)
+        self.tsc1_counter = (self.tsc1_counter + 1) % 8
+        return self.codec["TSC1"].frame_id, data
+
+    def xbr(self, cmd: sv.Command) -> tuple[int, bytes]:
+        active = cmd.brake_accel_mps2 is not None and cmd.brake_accel_mps2 < 0
+        values = {
+            "ExternalAccelerationDemand": max(cmd.brake_accel_mps2, -15.687) if active else 0.0,
+            "XBREBIMode": "NoEnduranceBrakeIntegration",
+            "XBRPriority": "LowPriority",
+            "XBRCtrlMode": "AccelerationControlMaximum" if active else "OverrideDisabled",
+            "XBRUrgency": 100.0 if active else 0.0,
+        }
+        data = self.codec.encode("XBR", values, counter=self.xbr_counter)
+        self.xbr_counter = (self.xbr_counter + 1) % 16
+        return self.codec["XBR"].frame_id, data
+
+    def tc1(self, cmd: sv.Command) -> tuple[int, bytes]:
+        data = self.codec.encode("TC1", {"TransRequestedGear": GEAR_NAMES[cmd.gear_request]})
+        return self.codec["TC1"].frame_id, data
+
+    def status(self, cmd: sv.Command, model_ok: bool) -> tuple[int, bytes]:
+        values = {
+            "EcoMode": int(cmd.mode),
+            "EcoHeartbeatCounter": self.heartbeat,
+            "EcoFaultFlags": int(cmd.causes) & 0xFFFF,
+            "EcoPolicyId": self.policy_id if model_ok else 0,
+            "EcoLastReason": min(cmd.reason_code, 250),
+        }
+        self.heartbeat = (self.heartbeat + 1) % 16
+        return self.codec["EcoStatus"].frame_id, self.codec.encode("EcoStatus", values)
+
+    def behaviour(self, action) -> list[tuple[int, bytes]]:
+        step = self.step
+        self.step = (self.step + 1) % 16
+        clip = np.clip
+        tq = {
+            "BhvTorqueAction": float(clip(action.torque_norm[0], -1.0, 1.0)),
+            "BhvTorqueMean": float(clip(action.torque_mean[0], -1.0, 1.0)),
+            "BhvTorqueStd": float(clip(action.torque_std[0], 0.0, 1.00375)),
+            "BhvStepCounter": step,
+            "BhvLogProb": float(clip(action.log_prob[0], -60.0, 4.255)),
+        }
+        p = clip(action.gear_probs[0], 0.0, 1.0)
+        gr = {
+            "BhvGearAction": int(action.gear_cmd[0]) + 1,
+            "BhvGearStepCounter": step,
+            "BhvGearProbDown": float(p[0]),
+            "BhvGearProbHold": float(p[1]),
+            "BhvGearProbUp": float(p[2]),
+            "BhvPolicyTag": self.policy_id & 0xFF,
+        }
+        c = self.codec
+        return [
+            (c["EcoBhvTorque"].frame_id, c.encode("EcoBhvTorque", tq)),
+            (c["EcoBhvGear"].frame_id, c.encode("EcoBhvGear", gr)),
+        ]
+
+
+class Controller:
+    """The process: bus I/O around one :class:`ControlPipeline`."""
+
+    def __init__(
+        self,
+        port,
+        pipeline: ControlPipeline,
+        codec: Codec,
+        policy_id: int,
+        logger=None,
+        period_s: float = 0.1,
+    ):
+        self.port = port
+        self.pipeline = pipeline
+        self.codec = codec
+        self.inputs = BusInputs(codec)
+        self.enc = CommandEncoder(codec, policy_id)
+        self.logger = logger
+        self.period_s = period_s
+        self.cycles = 0
+        self.latencies_us: list[float] = []
+        self.modes: dict[str, int] = {}
+        self.transitions: list[str] = []
+        self.command = sv.handback_command(sv.Mode.PASSIVE)
+        self.send_failures = 0
+        self.sent = 0
+        self.last_trigger_wall = None
+        self.last_frame_wall = time.monotonic()
+        self.handbacks_on_watchdog = 0
+
+    @property
+    def now_s(self) -> float:
+        return self.cycles * self.period_s
+
+    def _send(self, frames) -> None:
+        for can_id, data in frames:
+            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
+            try:
+                self.port.send(msg)
+            except BusError:
+                self.send_failures += 1
+                raise
+            self.sent += 1
+            if self.logger is not None:
+                msg.timestamp = time.time()
+                self.logger(msg)
+
+    def _commands(self, cmd: sv.Command, action=None) -> list[tuple[int, bytes]]:
+        frames = [self.enc.tsc1(cmd), self.enc.xbr(cmd), self.enc.tc1(cmd)]
+        if action is not None and getattr(self.pipeline.policy, "explore", False):
+            frames += self.enc.behaviour(action)
+        frames.append(self.enc.status(cmd, self.pipeline.model_verified))
+        return frames
+
+    def run_cycle(self, t_trigger: float) -> None:
+        self.cycles += 1
+        res = self.pipeline.cycle(self.inputs.readings(self.now_s))
+        self.command = res.command
+        self.modes[res.command.mode.name] = self.modes.get(res.command.mode.name, 0) + 1
+        if res.mode_changed or self.cycles <= 3:
+            self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")
+        self._send(self._commands(res.command, res.action))
+        self.latencies_us.append((time.perf_counter() - t_trigger) * 1e6)
+
+    def watchdog(self, wall_since_trigger_s: float) -> None:
+        """No trigger for too long: age everything by the wall time and let the supervisor act."""
+        r = self.inputs.readings(self.now_s + wall_since_trigger_s)
+        aged = {
+            f: sv.Reading(
+                getattr(r, f).value,
+                getattr(r, f).age_s + wall_since_trigger_s,
+                getattr(r, f).status,
+            )
+            for f in r.__dataclass_fields__
+            if isinstance(getattr(r, f), sv.Reading)
+        }
+        from dataclasses import replace
+
+        r = replace(r, **aged)
+        was = self.command.mode
+        self.command = self.pipeline.tick(r)
+        if self.command.mode is not was:
+            self.handbacks_on_watchdog += 1
+            self.transitions.append(
+                f"watchdog after {wall_since_trigger_s:.3f} s: {self.command.mode.name}"
+            )
+        self._send(self._commands(self.command))
+
+    def summary(self) -> dict:
+        lat = np.asarray(self.latencies_us) if self.latencies_us else np.zeros(1)
+        counts, _ = np.histogram(lat, bins=(0, *LATENCY_BINS_US, math.inf))
+        st = self.pipeline.state.stats
+        return {
+            "controller": getattr(self.pipeline.policy, "name", "policy"),
+            "cycles": self.cycles,
+            "modes": self.modes,
+            "transitions": self.transitions[:200],
+            "latency_us": {
+                "p50": float(np.percentile(lat, 50)),
+                "p99": float(np.percentile(lat, 99)),
+                "max": float(lat.max()),
+                "histogram": {
+                    f"<{b}" if b != math.inf else f">={LATENCY_BINS_US[-1]}": int(c)
+                    for b, c in zip((*LATENCY_BINS_US, math.inf), counts)
+                },
+            },
+            "supervisor": {k: getattr(st, k) for k in st.__dataclass_fields__},
+            "frames": {
+                "received": self.inputs.frames,
+                "sent": self.sent,
+                "send_failures": self.send_failures,
+            },
+            "codec": self.codec.stats.as_dict(),
+            "bam": {
+                "completed": sum(self.inputs.bam.stats.completed.values()),
+                "aborted": dict(self.inputs.bam.stats.aborted),
+            },
+            "foreign_sa_frames": self.inputs.foreign_sa_frames,
+            "watchdog_handbacks": self.handbacks_on_watchdog,
+        }
+
+    def loop(self, max_cycles: int | None, idle_exit_s: float, repeat: bool = True) -> int:
+        """Run until the plant goes quiet, ``max_cycles``, or a bus failure. Returns exit code."""
+        tick = 0.010
+        next_repeat = time.monotonic() + tick
+        n_repeat = 0
+        while True:
+            now_wall = time.monotonic()
+            timeout = max(0.0, min(next_repeat - now_wall, tick))
+            msg = self.port.recv(timeout)
+            t_rx = time.perf_counter()
+            now_wall = time.monotonic()
+            if msg is not None:
+                self.last_frame_wall = now_wall
+                if self.logger is not None:
+                    self.logger(msg)
+                name = self.inputs.ingest(msg, self.now_s + self.period_s)
+                if name == TRIGGER:
+                    self.last_trigger_wall = now_wall
+                    self.run_cycle(t_rx)
+                    if self.command.exit_requested:
+                        return 3
+                    if max_cycles is not None and self.cycles >= max_cycles:
+                        return 0
+                    next_repeat = now_wall + tick
+                    continue
+            if now_wall >= next_repeat:
+                n_repeat += 1
+                next_repeat = now_wall + tick
+                since = (
+                    None if self.last_trigger_wall is None else now_wall - self.last_trigger_wall
+                )
+                if since is not None and since > 3 * self.period_s and not self.command.is_handback:
+                    self.watchdog(since)
+                elif repeat and since is not None and since < 2 * self.period_s:
+                    frames = [self.enc.tsc1(self.command)]
+                    if n_repeat % 2 == 0:
+                        frames.append(self.enc.xbr(self.command))
+                    if n_repeat % 5 == 0:
+                        frames.append(self.enc.tc1(self.command))
+                    self._send(frames)
+                elif since is not None and since > 3 * self.period_s and n_repeat % 10 == 0:
+                    self._send(
+                        [
+                            self.enc.tsc1(self.command),
+                            self.enc.status(self.command, self.pipeline.model_verified),
+                        ]
+                    )
+                elif self.last_trigger_wall is None and n_repeat % 10 == 0:
+                    # not started: announce ourselves (passive) so a lockstep plant waits for us
+                    self._send([self.enc.status(self.command, self.pipeline.model_verified)])
+                if (
+                    self.last_trigger_wall is not None
+                    and now_wall - self.last_frame_wall > idle_exit_s
+                ):
+                    return 0
+
+
+def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
+    """The pipeline for ``--policy``; a refused policy file leaves the controller passive."""
+    limits = paper_limits() if args.limits == "paper" else sv.Limits()
+    if args.policy == "baseline":
+        return ControlPipeline(BaselinePolicy(), limits=limits), 0, None
+    try:
+        pol = OnnxPolicy(args.policy, explore=args.explore, seed=args.seed)
+    except PolicyError as exc:
+        return ControlPipeline(BaselinePolicy(), limits=limits, model_verified=False), 0, str(exc)
+    return ControlPipeline(pol, limits=limits), pol.policy_id, None
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="ecoshift controller", description=__doc__.splitlines()[0])
+    add_bus_arguments(p)
+    p.add_argument(
+        "--policy", required=True, help="policy file (P.onnx with P.manifest.json) or 'baseline'"
+    )
+    p.add_argument(
+        "--explore", action="store_true", help="sample torque and gear; send the behaviour frames"
+    )
+    p.add_argument("--seed", type=int, default=0, help="exploration seed")
+    p.add_argument(
+        "--log", type=Path, help="log every frame seen and sent (.blf/.asc/.log/... by suffix)"
+    )
+    p.add_argument(
+        "--json", type=Path, help="write the run summary (modes, latency histogram, counts)"
+    )
+    p.add_argument("--max-cycles", type=int, default=None, help="stop after N control cycles")
+    p.add_argument(
+        "--idle-exit", type=float, default=3.0, help="exit after S s without frames (plant done)"
+    )
+    p.add_argument(
+        "--limits",
+        choices=("paper", "partb"),
+        default="paper",
+        help="supervisor profile: 'paper' (whole cycle, docs/safety.md) or Part B defaults",
+    )
+    p.add_argument(
+        "--tsc1-fold", choices=tuple(j1939.FOLDS), default="da2018", help="TSC1 checksum fold"
+    )
+    p.add_argument("--no-repeat", action="store_true", help="do not repeat commands between cycles")
+    args = p.parse_args(argv)
+    codec = Codec.load(folds={"TSC1": args.tsc1_fold})
+    pipeline, policy_id, refused = build_pipeline(args)
+    if refused:
+        print(f"ecoshift controller: policy refused, staying PASSIVE: {refused}", file=sys.stderr)
+    period = float(getattr(pipeline.policy, "control_period_s", 0.1))
+    logger = can.Logger(str(args.log)) if args.log else None
+    port = open_bus(
+        args.interface,
+        args.channel,
+        args.bitrate,
+        can_filters=None if logger else can_filters(codec),
+    )
+    print(
+        f"controller: {getattr(pipeline.policy, 'name', '?')} on {port.config.describe()}, "
+        f"period {period} s",
+        flush=True,
+    )
+    ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
+    rc = 0
+    try:
+        rc = ctl.loop(args.max_cycles, args.idle_exit, repeat=not args.no_repeat)
+        if rc == 3:
+            print(
+                "ecoshift controller: bus failure reported by the supervisor, handed back",
+                file=sys.stderr,
+            )
+    except BusError as exc:
+        print(f"ecoshift controller: {exc}; handing back and exiting", file=sys.stderr)
+        try:
+            ctl._send([ctl.enc.tsc1(sv.handback_command(sv.Mode.FALLBACK))] * 5)
+        except BusError:
+            pass  # the bus is gone; the engine's own TSC1 timeout takes over
+        rc = 3
+    except KeyboardInterrupt:
+        rc = 0
+    finally:
+        summary = ctl.summary()
+        summary["exit_code"] = rc
+        if refused:
+            summary["policy_refused"] = refused
+        if args.json:
+            args.json.write_text(json.dumps(summary, indent=2))
+        if logger is not None:
+            logger.stop()
+        port.shutdown()
+    lat = summary["latency_us"]
+    print(
+        f"controller: {ctl.cycles} cycles, modes {summary['modes']}, "
+        f"latency p50 {lat['p50']:.0f} us "
+        f"p99 {lat['p99']:.0f} us, frames rx {ctl.inputs.frames} tx {ctl.sent}, exit {rc}",
+        flush=True,
+    )
+    return rc

@@ -1,0 +1,113 @@
+"""Gymnasium ``Env`` wrapper around the batched plant with one vehicle.
+
+Spaces:
+
+* observation: ``Box(4,)`` float32 = [V_e m/s, A_e m/s², A_des m/s², n_g] (see
+  :data:`plant_sim.env.OBS_LOW` / ``OBS_HIGH``);
+* action: ``Dict(wheel_torque_nm=Box(1,) in [-T_t,max, T_t,max], gear_cmd=Discrete(3, start=-1))``
+  so ``gear_cmd`` is -1 (down), 0 (hold) or +1 (up) directly.
+
+``info["gear_mask"]`` is the (down, hold, up) feasibility of the next action and
+``info["action_mask"]`` the same as int8, for Gymnasium-style masking of the Discrete part.
+The episode is truncated at the end of the cycle and terminated on a collision (see
+:mod:`plant_sim.env`); after either, call ``reset`` (no autoreset inside a single ``Env``).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from plant_sim.cycles import Cycle
+from plant_sim.env import OBS_HIGH, OBS_LOW, VecPlantEnv
+from plant_sim.params import PlantParams
+from plant_sim.reward import RewardConfig
+from plant_sim.road import GradeProfile
+
+
+class TruckEnv(gym.Env):
+    """One truck following the lead on a drive cycle, as a Gymnasium environment."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+
+    def __init__(
+        self,
+        cycle: str | Cycle = "ftp_hudds",
+        params: PlantParams | None = None,
+        *,
+        grade: GradeProfile | None = None,
+        reward: RewardConfig | str | None = None,
+        randomize_lead: bool = False,
+        terminate_on_collision: bool = True,
+    ) -> None:
+        super().__init__()
+        self._vec = VecPlantEnv(
+            1,
+            cycle,
+            params,
+            grade=grade,
+            reward=reward,
+            randomize_lead=randomize_lead,
+            terminate_on_collision=terminate_on_collision,
+            autoreset=False,
+        )
+        torque_max = np.float32(self._vec.wheel_torque_max_nm)
+        self.observation_space = spaces.Box(
+            low=OBS_LOW.astype(np.float32), high=OBS_HIGH.astype(np.float32), dtype=np.float32
+        )
+        self.action_space = spaces.Dict(
+            {
+                "wheel_torque_nm": spaces.Box(
+                    low=-torque_max, high=torque_max, shape=(1,), dtype=np.float32
+                ),
+                "gear_cmd": spaces.Discrete(3, start=-1),
+            }
+        )
+
+    @property
+    def vec_env(self) -> VecPlantEnv:
+        """The underlying one-vehicle batched environment."""
+        return self._vec
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        # Gymnasium semantics: a seeded reset re-creates the generator, an unseeded one goes on.
+        if seed is not None:
+            obs, info = self._vec.reset(seed=seed)
+        else:
+            obs, info = self._vec.reset(seed=int(self.np_random.integers(2**31)))
+        return self._obs(obs), self._info(info)
+
+    def step(self, action: dict[str, Any]) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        torque = np.asarray(action["wheel_torque_nm"], dtype=np.float64).reshape(1)
+        gear = np.asarray(action["gear_cmd"]).reshape(1)
+        obs, reward, terminated, truncated, info = self._vec.step((torque, gear))
+        return (
+            self._obs(obs),
+            float(reward[0]),
+            bool(terminated[0]),
+            bool(truncated[0]),
+            self._info(info),
+        )
+
+    @staticmethod
+    def _obs(obs: np.ndarray) -> np.ndarray:
+        return np.clip(obs[0], OBS_LOW, OBS_HIGH).astype(np.float32)
+
+    @staticmethod
+    def _info(info: dict[str, Any]) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "gear_mask": info["gear_mask"][0].copy(),
+            "action_mask": info["gear_mask"][0].astype(np.int8),
+        }
+        if "reward_terms" in info:
+            out["reward_terms"] = info["reward_terms"][0].copy()
+            out["shift_overridden"] = bool(info["shift_overridden"][0])
+        if "episode" in info:
+            out["episode"] = {k: float(v[0]) for k, v in info["episode"].items()}
+        return out

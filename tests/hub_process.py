@@ -1,0 +1,39 @@
+"""Start and stop an ``ecoshift hub`` process (shared by fixtures and tests)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+
+
+def start_hub_process() -> tuple[subprocess.Popen, str]:
+    """Start ``ecoshift hub --port 0`` and return (process, ws URL) once it listens."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "controller.cli", "hub", "--port", "0"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    deadline = time.monotonic() + 20
+    line = ""
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if line.startswith("hub listening on "):
+            return proc, line.split("hub listening on ", 1)[1].strip()
+        if proc.poll() is not None:
+            break
+    proc.kill()
+    raise RuntimeError(f"hub did not start: {line!r}")
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)

@@ -1,0 +1,261 @@
+"""Plant and controller as separate processes over a hub: agreement, faults, logs, replay."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import pytest
+from closed_loop_helpers import cli, metrics, run_plant, start_controller, write_short_cycle
+
+from controller.codec import Codec
+from plant_sim.evaluate import evaluate
+from plant_sim.params import PlantParams
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "controller"))
+from policy_factory import write_policy
+
+KEYS = ("mpg", "fuel_kg", "accel_rmse", "distance_km")
+
+
+def _in_process_baseline(cycle: str) -> dict:
+    (res,) = evaluate("baseline", [cycle], PlantParams())
+    m = res.metrics
+    return {k: getattr(m, k) for k in (*KEYS, "shifts", "collisions")}
+
+
+@pytest.mark.slow
+def test_hudds_baseline_over_the_bus_matches_in_process_within_1pct(hub_url, tmp_path):
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
+    bus = metrics(
+        run_plant(hub_url, "hudds", tmp_path / "plant.json", "--wait-for-controller", "30")
+    )
+    out, err = ctl.communicate(timeout=60)
+    assert ctl.returncode == 0, out + err
+    ref = _in_process_baseline("hudds")
+    for k in KEYS:
+        assert bus[k] == pytest.approx(ref[k], rel=0.01), k
+    assert abs(bus["shifts"] - ref["shifts"]) <= max(1, round(0.01 * ref["shifts"]))
+    assert bus["collisions"] == 0
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    assert summary["modes"]["ACTIVE"] > 0.99 * summary["cycles"]
+    assert sum(summary["latency_us"]["histogram"].values()) == summary["cycles"]
+
+
+def test_onnx_policy_closed_loop_with_exploration_publishes_behaviour_frames(hub_url, tmp_path):
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    policy = write_policy(tmp_path / "tiny.onnx", hold_bias=3.0)
+    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json", "--explore", "--seed", "1")
+    log = tmp_path / "run.blf"
+    plant = run_plant(
+        hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30", "--log", str(log)
+    )
+    out, err = ctl.communicate(timeout=60)
+    assert ctl.returncode == 0, out + err
+    m = metrics(plant)
+    assert m["collisions"] == 0  # an untrained actor barely drives, but never hits the lead
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    codec = Codec.load()
+    names = [codec.lookup(msg.arbitration_id) for msg in can.LogReader(str(log))]
+    counts = {
+        n: sum(1 for x in names if x is not None and x.name == n)
+        for n in ("EcoBhvTorque", "EcoBhvGear", "CCVS1")
+    }
+    assert counts["EcoBhvTorque"] == counts["EcoBhvGear"] >= summary["modes"].get("ACTIVE", 0) > 400
+    assert counts["CCVS1"] >= summary["cycles"]
+
+
+def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
+    plant = subprocess.Popen(
+        cli(
+            "plant",
+            "-i",
+            "remote",
+            "-c",
+            hub_url,
+            "--cycle",
+            cycle,
+            "--json",
+            str(tmp_path / "p.json"),
+            "--wait-for-controller",
+            "30",
+            "--realtime",
+            "--no-progress",
+        ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(12)  # ~10 s of driving in real time with the controller in charge
+    ctl.send_signal(signal.SIGKILL)
+    ctl.wait(10)
+    out, err = plant.communicate(timeout=120)
+    assert plant.returncode == 0, out + err
+    p = json.loads((tmp_path / "p.json").read_text())
+    m = metrics(p)
+    assert m["collisions"] == 0
+    bus = p["bus"]
+    assert bus["override_periods"] > 50  # the controller drove for a while
+    assert bus["fallback_periods"] > 200  # then the plant's own baseline took over
+
+
+def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path):
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
+    with can.Bus(interface="remote", channel=hub_url) as spy:
+        plant = subprocess.Popen(
+            cli(
+                "plant",
+                "-i",
+                "remote",
+                "-c",
+                hub_url,
+                "--cycle",
+                cycle,
+                "--realtime",
+                "--no-progress",
+                "--wait-for-controller",
+                "30",
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        codec = Codec.load()
+        tsc1_id = codec["TSC1"].frame_id
+        t_end = time.monotonic() + 10
+        active_seen = False
+        while time.monotonic() < t_end:  # wait until the controller is in torque control
+            m = spy.recv(0.5)
+            if m is not None and m.arbitration_id == tsc1_id and (m.data[0] & 0x3) == 2:
+                active_seen = True
+                break
+        assert active_seen
+        plant.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        plant.wait(10)
+        handback_at = None
+        while time.monotonic() - t_kill < 3:
+            m = spy.recv(0.2)
+            if m is not None and m.arbitration_id == tsc1_id and (m.data[0] & 0x3) == 0:
+                handback_at = time.monotonic() - t_kill
+                break
+    out, err = ctl.communicate(timeout=30)
+    assert handback_at is not None, out + err
+    # stale after 3 periods (0.3 s), handed back on the next control tick: < 0.3 s + one period
+    assert handback_at < 0.3 + 0.1 + 0.1
+    assert ctl.returncode == 0
+
+
+def test_refused_policy_keeps_the_controller_passive(hub_url, tmp_path):
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    policy = write_policy(tmp_path / "tiny.onnx")
+    data = bytearray(policy.read_bytes())
+    data[100] ^= 0xFF
+    policy.write_bytes(bytes(data))
+    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json")
+    plant = run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
+    _out, err = ctl.communicate(timeout=60)
+    assert "policy refused" in err and "does not match the manifest" in err
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    assert "ACTIVE" not in summary["modes"]
+    assert plant["bus"]["override_periods"] == 0
+    assert metrics(plant)["collisions"] == 0
+
+
+def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, tmp_path):
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    log = tmp_path / "bus.log"
+    logger = subprocess.Popen(
+        [sys.executable, "-m", "can.logger", "-i", "remote", "-c", hub_url, "-f", str(log)]
+    )
+    time.sleep(1.0)
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
+    run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
+    ctl.communicate(timeout=60)
+    logger.send_signal(signal.SIGINT)
+    logger.wait(10)
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) > 600 * 10
+    # replay the recorded plant frames into a fresh controller (on a fresh hub) at recorded timing
+    from hub_process import start_hub_process, stop_process
+
+    hub2, url2 = start_hub_process()
+    try:
+        ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "2")
+        time.sleep(1.0)
+        player = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "can.player",
+                "-i",
+                "remote",
+                "-c",
+                url2,
+                "--ignore-timestamps",
+                str(log),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert player.returncode == 0, player.stderr
+        out, err = ctl2.communicate(timeout=60)
+    finally:
+        stop_process(hub2)
+    assert ctl2.returncode == 0, out + err
+    s2 = json.loads((tmp_path / "ctl2.json").read_text())
+    assert s2["cycles"] >= 590
+    assert s2["foreign_sa_frames"] > 0  # the replay also carries the first controller's frames
+
+
+FLOOD = """
+import random, sys, time
+import can
+bus = can.Bus(interface="remote", channel=sys.argv[1])
+rng = random.Random(3)
+t_end = time.monotonic() + float(sys.argv[2])
+n = 0
+while time.monotonic() < t_end:
+    for _ in range(30):  # ~3000 frames/s of unrelated traffic, J1939 priority 0..7
+        can_id = rng.randrange(1 << 29)
+        if (can_id & 0xFF) in (0x00, 0x03, 0x0B, 0x17, 0x27):
+            can_id ^= 0x40
+        bus.send(can.Message(arbitration_id=can_id, data=rng.randbytes(8), is_extended_id=True))
+        n += 1
+    time.sleep(0.01)
+print(n)
+bus.shutdown()
+"""
+
+
+def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_path):
+    from closed_loop_helpers import write_tiny_cycle
+
+    cycle = str(write_tiny_cycle(tmp_path / "tiny.csv"))
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
+    flood = subprocess.Popen(
+        [sys.executable, "-c", FLOOD, hub_url, "30"], stdout=subprocess.PIPE, text=True
+    )
+    plant = run_plant(
+        hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30", "--realtime"
+    )
+    out, err = ctl.communicate(timeout=60)
+    flooded = int(flood.communicate(timeout=60)[0].strip())
+    assert ctl.returncode == 0, out + err
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    bus = plant["bus"]
+    assert summary["watchdog_handbacks"] == 0
+    assert summary["latency_us"]["p99"] < 20_000
+    # after the eco switch (1.5 s) and the 1 s healthy entry period the controller kept control
+    assert bus["override_periods"] >= bus["periods"] - 40
+    assert metrics(plant)["collisions"] == 0
+    assert flooded > 24 * 1500  # the flood really ran, at over 1500 frames/s

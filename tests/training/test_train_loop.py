@@ -1,0 +1,138 @@
+"""End-to-end tests of ``ecoshift train`` on a 60-s slice of ftp_hudds (seconds, not minutes).
+
+Real simulator, real learner, real export and onnxruntime; the run is tiny (4 trucks, a few
+dozen learner updates) so that it checks the plumbing, not the learning.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from train_helpers import tiny_args, write_slice
+
+from controller.policy import OnnxPolicy
+from training.checkpoint import load_checkpoint
+from training.curves import CSV_COLUMNS, read_rows
+from training.train import main, score
+
+EXPORT_RUN_KEYS = (
+    "torque_scale_nm",
+    "control_period_s",
+    "dbc_sha256",
+    "gear_ratios",
+    "final_drive",
+    "reward_weights",
+    "reward_set",
+    "command",
+    "git_commit",
+    "wall_time_s",
+    "preset",
+    "training_cycles",
+    "training_cycle_names",
+)
+
+
+@pytest.fixture(scope="module")
+def slice_csv(tmp_path_factory) -> Path:
+    return write_slice(tmp_path_factory.mktemp("cycle") / "ftp_slice60.csv")
+
+
+@pytest.fixture(scope="module")
+def exported_run(tmp_path_factory, slice_csv) -> tuple[Path, Path]:
+    """One training cycle with export: (run dir, policy path)."""
+    root = tmp_path_factory.mktemp("run")
+    out, policy = root / "run", root / "policies" / "tiny.onnx"
+    assert main(tiny_args(slice_csv, out, 1, "--export", str(policy))) == 0
+    return out, policy
+
+
+def test_smoke_run_writes_checkpoints_log_and_plot(exported_run):
+    out, _ = exported_run
+    for name in ("last.pt", "best.pt", "curves.csv", "curves.png", "train.log"):
+        assert (out / name).is_file(), name
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    payload = load_checkpoint(out / "last.pt")
+    assert payload["replay"] is not None
+    assert payload["learner"]["num_updates"] > 0
+    run = payload["run"]
+    for key in EXPORT_RUN_KEYS:
+        assert key in run, key
+    assert run["training_cycles"] == 1
+    assert run["training_cycle_names"] == ["ftp_slice60"]
+    assert run["reward_set"] == "A" and run["seed"] == 3
+    assert run["command"].startswith("ecoshift train ")
+    assert len(run["dbc_sha256"]) == 64 and len(run["gear_ratios"]) == 10
+
+
+def test_curves_csv_has_the_columns_and_one_row_per_cycle(exported_run):
+    out, _ = exported_run
+    header = (out / "curves.csv").read_text().splitlines()[0].split(",")
+    assert tuple(header) == CSV_COLUMNS
+    rows = read_rows(out / "curves.csv")
+    assert [r["cycle"] for r in rows] == [0.0, 1.0]
+    assert rows[0]["learner_updates"] == 0 and rows[1]["learner_updates"] > 0
+    assert rows[1]["env_steps"] == 600  # one 60-s cycle at 0.1 s
+    for r in rows:
+        assert math.isfinite(r["eval_mpg"]) and r["eval_mpg"] > 0
+        assert r["eval_accel_rmse"] >= 0
+    assert math.isfinite(rows[1]["critic_loss"])
+    assert sum(r["is_best"] for r in rows) >= 1
+
+
+def test_export_loads_in_the_controller_runtime(exported_run):
+    out, policy = exported_run
+    pol = OnnxPolicy(policy)
+    prov = pol.metadata["provenance"]
+    assert prov["command"].startswith("ecoshift train ") and "--export" in prov["command"]
+    assert prov["seed"] == 3 and prov["preset"] == "cpu"
+    assert prov["training_cycle_names"] == ["ftp_slice60"]
+    assert prov["wall_time_s"] > 0
+    best = load_checkpoint(out / "best.pt")
+    assert prov["training_cycles"] == best["run"]["training_cycles"]
+    torque, gear = pol.act(np.array([[5.0, 0.2, 0.5, 3.0]]), np.array([[1, 1, 1]], bool))
+    assert np.isfinite(torque).all() and gear[0] in (-1, 0, 1)
+
+
+def test_resume_continues_identically(tmp_path, slice_csv):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    assert main(tiny_args(slice_csv, straight, 2)) == 0
+    assert main(tiny_args(slice_csv, split, 1)) == 0
+    assert main(tiny_args(slice_csv, split, 2, "--resume")) == 0
+    a, b = read_rows(straight / "curves.csv"), read_rows(split / "curves.csv")
+    assert len(a) == len(b) == 3
+    for ra, rb in zip(a, b):
+        for col in CSV_COLUMNS:
+            if col != "wall_time_s":
+                assert ra[col] == rb[col] or (math.isnan(ra[col]) and math.isnan(rb[col])), col
+    la = load_checkpoint(straight / "last.pt")["learner"]
+    lb = load_checkpoint(split / "last.pt")["learner"]
+    assert la["num_updates"] == lb["num_updates"] > 0
+    for part in ("actor", "critic"):
+        for k, v in la[part].items():
+            assert torch.equal(v, lb[part][k]), (part, k)
+
+
+def test_resume_refuses_a_different_reward_set(tmp_path, slice_csv, capsys):
+    out = tmp_path / "r"
+    assert main(tiny_args(slice_csv, out, 0)) == 0
+    args = tiny_args(slice_csv, out, 1, "--resume")
+    args[args.index("--reward") + 1] = "B"
+    assert main(args) == 2
+    assert "reward_set='A'" in capsys.readouterr().err
+
+
+def test_resume_without_checkpoint_is_an_error(tmp_path, slice_csv, capsys):
+    assert main(tiny_args(slice_csv, tmp_path / "none", 1, "--resume")) == 2
+    assert "last.pt does not exist" in capsys.readouterr().err
+
+
+def test_score_requires_rmse_bound_and_no_collision():
+    assert score(12.0, 0.35, 0, 0.40) == 12.0
+    assert score(12.0, 0.41, 0, 0.40) == -math.inf
+    assert score(12.0, 0.30, 1, 0.40) == -math.inf
+    assert score(-3.0, 0.20, 0, 0.40) == -3.0
+    assert score(float("nan"), 0.20, 0, 0.40) == -math.inf

@@ -1,0 +1,130 @@
+"""Learning-curve log: one CSV row per training cycle, and a PNG of the curves.
+
+The CSV is the record ``bench/train_bench.py`` reads (time to +10 % MPG) and the source of the
+PNG, so its columns are fixed here (:data:`CSV_COLUMNS`) and checked on resume.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Any
+
+__all__ = ["CSV_COLUMNS", "append_row", "plot_curves", "read_rows", "truncate_rows"]
+
+CSV_COLUMNS: tuple[str, ...] = (
+    "cycle",
+    "env_steps",
+    "learner_updates",
+    "wall_time_s",
+    "train_reward_mean",
+    "train_episodes",
+    "train_mpg",
+    "train_collisions",
+    "eval_reward_mean",
+    "eval_mpg",
+    "eval_mpg_gain_pct",
+    "eval_accel_rmse",
+    "eval_shifts",
+    "eval_collisions",
+    "eval_min_gap_m",
+    "eval_score",
+    "is_best",
+    "critic_loss",
+    "q_mean",
+    "eta",
+    "alpha_mean",
+    "alpha_gear",
+    "kl_mean_rel",
+    "kl_gear_rel",
+    "kl_q_rel",
+    "policy_std_mean",
+    "gear_entropy",
+    "retrace_c_mean",
+)
+"""Columns of ``curves.csv``. cycle 0 is the warm-started policy before any RL update."""
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.6g}"
+    return str(v)
+
+
+def append_row(path: Path, row: dict[str, Any]) -> None:
+    """Append one row (all :data:`CSV_COLUMNS`, no others); writes the header for a new file."""
+    missing = [c for c in CSV_COLUMNS if c not in row]
+    extra = [c for c in row if c not in CSV_COLUMNS]
+    if missing or extra:
+        raise ValueError(f"{path}: row missing {missing} / unknown {extra}")
+    new = not path.exists() or path.stat().st_size == 0
+    with open(path, "a", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        if new:
+            w.writerow(CSV_COLUMNS)
+        w.writerow([_fmt(row[c]) for c in CSV_COLUMNS])
+
+
+def read_rows(path: Path) -> list[dict[str, float]]:
+    """All rows as floats (empty cells -> nan). A wrong header is an error naming the file."""
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if header is None:
+            return []
+        if tuple(header) != CSV_COLUMNS:
+            raise ValueError(f"{path}: header {header} is not the ecoshift curves header")
+        rows = []
+        for lineno, rec in enumerate(reader, start=2):
+            if len(rec) != len(CSV_COLUMNS):
+                raise ValueError(f"{path}:{lineno}: {len(rec)} fields, expected {len(CSV_COLUMNS)}")
+            rows.append({c: (float(v) if v != "" else math.nan) for c, v in zip(CSV_COLUMNS, rec)})
+    return rows
+
+
+def truncate_rows(path: Path, last_cycle: int) -> int:
+    """Drop rows with cycle > last_cycle (a crash between log and checkpoint); returns kept."""
+    if not path.exists():
+        return 0
+    rows = read_rows(path)
+    keep = [r for r in rows if r["cycle"] <= last_cycle]
+    if len(keep) != len(rows):
+        with open(path, encoding="utf-8") as f:
+            lines = f.read().splitlines()
+        with open(path, "w", encoding="utf-8") as f:
+            f.write("\n".join(lines[: 1 + len(keep)]) + "\n")
+    return len(keep)
+
+
+def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
+    """Four panels against learner updates: MPG gain, accel RMSE, shifts, train reward."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_rows(csv_path)
+    if not rows:
+        return
+    x = [r["cycle"] for r in rows]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5), sharex=True)
+    panels = (
+        ("eval_mpg_gain_pct", "eval MPG vs baseline [%]", 10.0),
+        ("eval_accel_rmse", "eval accel RMSE [m/s²]", 0.40),
+        ("eval_shifts", "eval shifts [-]", None),
+        ("train_reward_mean", "train reward per step [-]", None),
+    )
+    for ax, (col, label, limit) in zip(axes.flat, panels):
+        ax.plot(x, [r[col] for r in rows], marker="o", ms=3)
+        if limit is not None:
+            ax.axhline(limit, color="gray", ls="--", lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("training cycle (0 = warm start)")
+    fig.suptitle(title or csv_path.parent.name)
+    fig.tight_layout()
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,570 @@
+"""``ecoshift train``: hybrid MPO + Retrace in the batched simulator, checkpoints, curves, export.
+
+    ecoshift train --preset cpu --reward A --seed 1 --out runs/rl_a --export policies/rl_a.onnx
+
+What one run does
+-----------------
+1. **Warm start** (:mod:`training.warmstart`): the paper's baseline drives ``num_envs`` trucks
+   through one training cycle with lead randomisation; the observations set the actor's and
+   critic's normalisation, the transitions seed the replay as off-policy data (Dirac behaviour:
+   1-step targets), and the actor is behaviour-cloned to the baseline. Cycle 0 of the log is
+   this warm-started policy.
+2. **Training cycles**: ``num_envs`` trucks drive the training cycle (``ftp_hudds``, lead speed
+   re-randomised every 60 s by the env), acting with ``Learner.act(deterministic=False)``, whose
+   log-probabilities are the behaviour log mu stored for Retrace. After every
+   ``env_steps_per_update`` env steps the learner does one update on ``sequences_per_batch``
+   windows. The first ``critic_warmup_updates`` updates train the critic only (actor and dual
+   learning rates held at 0): the E-step would otherwise re-weight the cloned policy with an
+   untrained critic. A training cycle is exactly one cycle's worth of env steps; at its end every
+   truck's episode is cut (flagged truncated, so Retrace bootstraps) and all trucks restart with
+   a reset seeded by (seed, cycle), which is what makes resume exact.
+3. **Evaluation** after each cycle: one deterministic run (mean torque, most probable gear) on
+   the evaluation cycle without randomisation, through ``plant_sim.rollout.run_policy`` (the
+   code ``ecoshift evaluate`` uses). **Score** = MPG gain over the baseline in % when
+   accel RMSE <= ``eval_rmse_max`` (0.40 m/s²) and 0 collisions, else -inf. The best-scoring
+   cycle is kept in ``best.pt``.
+4. **Files** in ``--out``: ``last.pt`` (learner + replay + run record, for ``--resume``),
+   ``best.pt`` (learner + run record), ``curves.csv`` and ``curves.png``, ``train.log`` (the
+   lines the progress bar summarises). With ``--export`` the best policy is written with
+   :func:`training.export.export_policy` at the end.
+
+Threads: simulator and learner alternate in one process, so the learner gets both cores by
+default (``--threads 2``). Two runs side by side must use ``--threads 1`` each: two 2-thread
+torch processes on 2 cores stall in OpenMP (see ``training.config.CPU_PRESET_RATIONALE``).
+
+See ``docs/training.md`` for the presets, the timings and the shipped policies' commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import math
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["LOOP_PRESETS", "TrainLoopConfig", "build_parser", "main", "score"]
+
+
+@dataclass(frozen=True)
+class TrainLoopConfig:
+    """Settings of the training loop around the learner (not in Table 1)."""
+
+    num_envs: int = 8
+    """Trucks simulated together (replay streams). 8 x 29,350 steps of ftp_hudds = 235k
+    transitions per training cycle, about one replay capacity of the cpu preset."""
+    env_steps_per_update: int = 16
+    """Env steps (of all trucks) between learner updates: 1,834 updates per ftp_hudds cycle;
+    each update samples 32 x 15 = 480 transitions, so each transition is replayed ~3.7 times."""
+    critic_warmup_updates: int = 1000
+    """First updates with the actor and the duals frozen (learning rate 0): policy evaluation
+    of the cloned policy before any improvement step."""
+    bc_steps: int = 3000
+    """Behaviour-cloning steps (batch 1024, Adam 1e-3) of the warm start; 0 disables it."""
+    bc_std: float = 0.02
+    """Torque std (normalised units) the cloned actor starts with: 0.02 x 73 kN·m ~ 1.5 kN·m at
+    the wheel, ~0.16 m/s² of exploration noise on this truck."""
+    baseline_seed_steps: int = -1
+    """Env steps of baseline driving put into the replay at the start; -1 = one whole training
+    cycle, 0 = none (and no behaviour cloning data either: the run starts from scratch)."""
+    eval_rmse_max: float = 0.40
+    """Acceleration RMSE bound (m/s²) for a policy to count as best (issue 5 target)."""
+
+    def __post_init__(self) -> None:
+        for name in ("num_envs", "env_steps_per_update"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 1")
+        for name in ("critic_warmup_updates", "bc_steps"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 0):
+                raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 0")
+        if not (isinstance(self.baseline_seed_steps, int) and self.baseline_seed_steps >= -1):
+            raise ValueError(
+                f"TrainLoopConfig.baseline_seed_steps={self.baseline_seed_steps!r} must be >= -1"
+            )
+        if not (0.0 < self.bc_std < 1.0):
+            raise ValueError(f"TrainLoopConfig.bc_std={self.bc_std!r} must be in (0, 1)")
+        if not (self.eval_rmse_max > 0):
+            raise ValueError(f"TrainLoopConfig.eval_rmse_max={self.eval_rmse_max!r} must be > 0")
+
+
+LOOP_PRESETS: dict[str, TrainLoopConfig] = {
+    "cpu": TrainLoopConfig(),
+    "paper": TrainLoopConfig(env_steps_per_update=8),
+}
+"""Loop settings per learner preset (flags override them)."""
+
+
+def score(mpg_gain_pct: float, accel_rmse: float, collisions: int, rmse_max: float) -> float:
+    """Evaluation criterion: the MPG gain (%) if the run is admissible, else -inf."""
+    if collisions > 0 or not (accel_rmse <= rmse_max) or not math.isfinite(mpg_gain_pct):
+        return -math.inf
+    return float(mpg_gain_pct)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``train`` argument parser."""
+    p = argparse.ArgumentParser(
+        prog="ecoshift train",
+        description="Train the hybrid MPO + Retrace agent in the batched simulator.",
+    )
+    p.add_argument("--preset", default="cpu", help="learner preset: cpu or paper (default cpu)")
+    p.add_argument("--reward", default="A", choices=("A", "B"), help="eq. (7) weight set")
+    p.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="run directory, e.g. runs/rl_a")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--cycles", type=int, default=10, help="training cycles to reach in total (default 10)"
+    )
+    p.add_argument("--export", type=Path, metavar="P.onnx", help="export the best policy here")
+    p.add_argument(
+        "--cycle",
+        default="ftp_hudds",
+        metavar="NAME_OR_CSV",
+        help="training cycle (default ftp_hudds)",
+    )
+    p.add_argument(
+        "--eval-cycle",
+        default=None,
+        metavar="NAME_OR_CSV",
+        help="evaluation cycle (default: the training cycle)",
+    )
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1, see the module docstring)"
+    )
+    p.add_argument("--num-envs", type=int, help="trucks simulated together")
+    p.add_argument("--env-steps-per-update", type=int, help="env steps between learner updates")
+    p.add_argument("--critic-warmup-updates", type=int, help="critic-only updates at the start")
+    p.add_argument("--bc-steps", type=int, help="behaviour-cloning steps of the warm start")
+    p.add_argument("--baseline-seed-steps", type=int, help="baseline env steps into the replay")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
+    base = LOOP_PRESETS.get(args.preset, TrainLoopConfig())
+    overrides = {
+        k: getattr(args, k)
+        for k in (
+            "num_envs",
+            "env_steps_per_update",
+            "critic_warmup_updates",
+            "bc_steps",
+            "baseline_seed_steps",
+        )
+        if getattr(args, k) is not None
+    }
+    return dataclasses.replace(base, **overrides)
+
+
+def _dbc_sha256() -> str:
+    from controller.layout import default_dbc_path
+
+    return hashlib.sha256(Path(default_dbc_path()).read_bytes()).hexdigest()
+
+
+def _set_lr(optimizer: Any, lr: float) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
+class _Log:
+    """train.log writer that also echoes through tqdm (so lines do not break the bar)."""
+
+    def __init__(self, path: Path, echo: bool) -> None:
+        self.path = path
+        self.echo = echo
+
+    def __call__(self, msg: str) -> None:
+        stamp = time.strftime("%H:%M:%S")
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(f"{stamp} {msg}\n")
+        if self.echo:
+            from tqdm import tqdm
+
+            tqdm.write(msg)
+
+
+def _evaluate(actor: Any, cycle: Any, params: Any, torque_scale_nm: float) -> Any:
+    from plant_sim.rollout import run_policy
+    from training.actor_policy import ActorPolicy
+
+    return run_policy(ActorPolicy(actor, torque_scale_nm), cycle, params, record_trace=False)
+
+
+def _eval_reward(actor: Any, cycle: Any, params: Any, reward: str, torque_scale: float) -> float:
+    """Mean per-step reward of the deterministic actor on the evaluation cycle (no noise)."""
+    import torch
+
+    from plant_sim.env import VecPlantEnv
+
+    env = VecPlantEnv(
+        1, cycle, params, reward=reward, terminate_on_collision=False, autoreset=False
+    )
+    obs, info = env.reset(seed=0)
+    total, steps = 0.0, 0
+    gears = np.array([-1, 0, 1])
+    with torch.no_grad():
+        for _ in range(env.model.num_steps):
+            out = actor(
+                torch.as_tensor(obs, dtype=torch.float32),
+                torch.as_tensor(info["gear_mask"], dtype=torch.float32),
+            )
+            t = np.clip(out.mean.numpy(), -1, 1) * torque_scale
+            g = gears[out.gear_logits.argmax(-1).numpy()]
+            obs, r, _term, trunc, info = env.step((t, g))
+            total += float(r[0])
+            steps += 1
+            if trunc[0]:
+                break
+    return total / max(steps, 1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ecoshift train``; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    try:
+        return _train(args, argv)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"ecoshift train: error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _train(args: argparse.Namespace, argv: list[str]) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from plant_sim.cycles import load_cycle
+    from plant_sim.env import VecPlantEnv
+    from plant_sim.params import PlantParams
+    from plant_sim.reward import WEIGHT_SETS
+    from plant_sim.rollout import make_policy, run_policy
+    from training.checkpoint import load_checkpoint, restore_replay, save_checkpoint
+    from training.config import get_preset
+    from training.curves import append_row, plot_curves, truncate_rows
+    from training.export import PolicyMetadata, Provenance, _git_commit, export_policy
+    from training.learner import Learner
+    from training.networks import obs_stats_from_samples
+    from training.replay import SequenceReplay, Transitions
+    from training.warmstart import behaviour_clone, collect_baseline, next_state
+
+    t_start = time.perf_counter()
+    preset = get_preset(args.preset)
+    loop = _loop_config(args)
+    if args.cycles < 0:
+        raise ValueError(f"--cycles={args.cycles} must be >= 0")
+    if args.threads < 1:
+        raise ValueError(f"--threads={args.threads} must be >= 1")
+    if args.export is not None and args.export.suffix != ".onnx":
+        raise ValueError(f"--export {args.export} must end in .onnx")
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    csv_path, png_path = out / "curves.csv", out / "curves.png"
+    log = _Log(out / "train.log", echo=not args.no_progress)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+
+    params = PlantParams()
+    train_cycle = load_cycle(args.cycle)
+    eval_cycle = load_cycle(args.eval_cycle or args.cycle)
+    env = VecPlantEnv(
+        loop.num_envs,
+        train_cycle,
+        params,
+        reward=args.reward,
+        randomize_lead=True,
+        terminate_on_collision=True,
+        seed=args.seed,
+    )
+    steps_per_cycle = env.model.num_steps
+    torque_scale = float(env.wheel_torque_max_nm)
+    lcfg = preset.learner
+    replay = SequenceReplay(
+        loop.num_envs, preset.replay.capacity_transitions, lcfg.retrace_steps, seed=args.seed
+    )
+    command = shlex.join(["ecoshift", "train", *argv])
+
+    if args.resume:
+        if not last_path.is_file():
+            raise FileNotFoundError(f"--resume: {last_path} does not exist")
+        payload = load_checkpoint(last_path)
+        run = dict(payload["run"])
+        for key, want in (
+            ("preset", args.preset),
+            ("reward_set", args.reward),
+            ("seed", args.seed),
+            ("loop", dataclasses.asdict(loop)),
+            ("training_cycle_names", [train_cycle.name]),
+        ):
+            if run.get(key) != want:
+                raise ValueError(
+                    f"--resume: {last_path} was trained with {key}={run.get(key)!r}, "
+                    f"this command has {want!r}"
+                )
+        learner = Learner.from_state_dict(payload["learner"], num_threads=args.threads)
+        if not restore_replay(payload, replay):
+            raise ValueError(f"--resume: {last_path} holds no replay")
+        kept = truncate_rows(csv_path, int(run["training_cycles"]))
+        log(
+            f"resumed {last_path}: cycle {run['training_cycles']}, "
+            f"{learner.num_updates} updates, {len(replay)} transitions, {kept} log rows"
+        )
+    else:
+        for stale in (last_path, best_path, csv_path, png_path):
+            stale.unlink(missing_ok=True)
+        baseline_eval = run_policy(
+            make_policy("baseline", params), eval_cycle, params, record_trace=False
+        ).metrics
+        seed_steps = steps_per_cycle if loop.baseline_seed_steps < 0 else loop.baseline_seed_steps
+        if seed_steps > 0:
+            data = collect_baseline(
+                env, seed_steps, torque_scale, replay=replay, seed=args.seed + 7919
+            )
+            obs_mean, obs_std = obs_stats_from_samples(data.obs)
+        else:
+            data = None
+            # No baseline data: centre and scale from nominal ranges (speed 0-30 m/s,
+            # accelerations +-2 m/s^2, gears 1-10).
+            obs_mean = np.array([15.0, 0.0, 0.0, 5.5])
+            obs_std = np.array([8.0, 1.0, 1.0, 3.0])
+        learner = Learner(lcfg, obs_mean, obs_std, seed=args.seed, num_threads=args.threads)
+        bc = {}
+        if data is not None and loop.bc_steps > 0:
+            bc = behaviour_clone(
+                learner.actor, data, loop.bc_steps, std_target=loop.bc_std, seed=args.seed
+            )
+            learner.target_actor.load_state_dict(learner.actor.state_dict())
+        log(
+            f"warm start: {replay.transitions_added} baseline transitions, "
+            f"baseline reward/step {data.reward_mean if data else float('nan'):.4f}, "
+            + ", ".join(f"{k} {v:.4g}" for k, v in bc.items())
+        )
+        run = {
+            "torque_scale_nm": torque_scale,
+            "control_period_s": float(params.control_period_s),
+            "dbc_sha256": _dbc_sha256(),
+            "gear_ratios": [float(r) for r in params.vehicle.drivetrain.gear_ratios],
+            "final_drive": float(params.vehicle.drivetrain.final_drive_ratio),
+            "reward_weights": [float(w) for w in WEIGHT_SETS[args.reward]],
+            "reward_set": args.reward,
+            "command": command,
+            "seed": int(args.seed),
+            "git_commit": _git_commit(),
+            "wall_time_s": 0.0,
+            "preset": args.preset,
+            "training_cycles": 0,
+            "training_cycle_names": [train_cycle.name],
+            "eval_cycle_name": eval_cycle.name,
+            "loop": dataclasses.asdict(loop),
+            "env_steps": 0,
+            "baseline_eval_mpg": float(baseline_eval.mpg),
+            "baseline_eval_accel_rmse": float(baseline_eval.accel_rmse),
+            "baseline_eval_shifts": int(baseline_eval.shifts),
+            "best_cycle": -1,
+            "best_score": -math.inf,
+            "best_eval": {},
+            "bc": {k: float(v) for k, v in bc.items()},
+        }
+
+    base_mpg = float(run["baseline_eval_mpg"])
+    wall_offset = float(run["wall_time_s"])
+    last_metrics: dict[str, float] = {}
+
+    def elapsed() -> float:
+        return wall_offset + (time.perf_counter() - t_start)
+
+    def evaluate_and_record(cycle_idx: int, train_stats: dict[str, float]) -> None:
+        """Score the current actor, write the CSV row and the checkpoints for ``cycle_idx``."""
+        res = _evaluate(learner.actor, eval_cycle, params, torque_scale)
+        m = res.metrics
+        gain = 100.0 * (m.mpg / base_mpg - 1.0)
+        s = score(gain, m.accel_rmse, m.collisions, loop.eval_rmse_max)
+        eval_r = _eval_reward(learner.actor, eval_cycle, params, args.reward, torque_scale)
+        is_best = s > float(run["best_score"]) or (cycle_idx == 0 and run["best_cycle"] < 0)
+        run["training_cycles"] = cycle_idx
+        run["env_steps"] = int(env_steps)
+        run["wall_time_s"] = elapsed()
+        if is_best:
+            run["best_cycle"] = cycle_idx
+            run["best_score"] = s
+            run["best_eval"] = {
+                "mpg": float(m.mpg),
+                "mpg_gain_pct": float(gain),
+                "accel_rmse": float(m.accel_rmse),
+                "shifts": int(m.shifts),
+                "collisions": int(m.collisions),
+            }
+        lm = last_metrics
+        row = {
+            "cycle": cycle_idx,
+            "env_steps": int(env_steps),
+            "learner_updates": learner.num_updates,
+            "wall_time_s": run["wall_time_s"],
+            "train_reward_mean": train_stats.get("reward", math.nan),
+            "train_episodes": train_stats.get("episodes", 0),
+            "train_mpg": train_stats.get("mpg", math.nan),
+            "train_collisions": train_stats.get("collisions", 0),
+            "eval_reward_mean": eval_r,
+            "eval_mpg": float(m.mpg),
+            "eval_mpg_gain_pct": gain,
+            "eval_accel_rmse": float(m.accel_rmse),
+            "eval_shifts": int(m.shifts),
+            "eval_collisions": int(m.collisions),
+            "eval_min_gap_m": float(m.min_gap_m),
+            "eval_score": s,
+            "is_best": int(is_best),
+            "critic_loss": lm.get("losses/critic", math.nan),
+            "q_mean": lm.get("critic/q_mean", math.nan),
+            "eta": lm.get("mpo/eta", math.nan),
+            "alpha_mean": lm.get("mpo/alpha_mean", math.nan),
+            "alpha_gear": lm.get("mpo/alpha_gear", math.nan),
+            "kl_mean_rel": lm.get("mpo/kl_mean_rel", math.nan),
+            "kl_gear_rel": lm.get("mpo/kl_gear_rel", math.nan),
+            "kl_q_rel": lm.get("mpo/kl_q_rel", math.nan),
+            "policy_std_mean": lm.get("policy/std_mean", math.nan),
+            "gear_entropy": lm.get("policy/gear_entropy", math.nan),
+            "retrace_c_mean": lm.get("retrace/c_mean", math.nan),
+        }
+        append_row(csv_path, row)
+        plot_curves(csv_path, png_path, title=f"{out.name}: reward {args.reward}, seed {args.seed}")
+        if is_best:
+            save_checkpoint(best_path, learner, None, run)
+        save_checkpoint(last_path, learner, replay, run)
+        log(
+            f"cycle {cycle_idx}: eval MPG {m.mpg:.3f} ({gain:+.2f} %), RMSE {m.accel_rmse:.3f}, "
+            f"shifts {m.shifts}, collisions {m.collisions}, reward/step {eval_r:.4f}; train "
+            f"reward/step {row['train_reward_mean']:.4f}, {learner.num_updates} updates"
+            + (" [best]" if is_best else "")
+        )
+        bar.set_postfix(
+            reward=f"{eval_r:.4f}",
+            mpg=f"{m.mpg:.2f}",
+            gain=f"{gain:+.1f}%",
+            rmse=f"{m.accel_rmse:.3f}",
+            shifts=int(m.shifts),
+        )
+
+    env_steps = int(run["env_steps"])
+    start_cycle = int(run["training_cycles"])
+    total_steps = max(args.cycles - start_cycle, 0) * steps_per_cycle
+    bar = tqdm(
+        total=total_steps,
+        unit="step",
+        desc=f"train {out.name}",
+        disable=args.no_progress,
+        mininterval=2.0,
+        smoothing=0.05,
+    )
+    if not args.resume:
+        evaluate_and_record(0, {})
+        start_cycle = 0
+    log(
+        f"preset {args.preset}: {lcfg.batch_layout()}; loop {dataclasses.asdict(loop)}; "
+        f"{steps_per_cycle} steps per cycle, threads {args.threads}"
+    )
+
+    for cycle_idx in range(start_cycle + 1, args.cycles + 1):
+        obs, info = env.reset(seed=args.seed * 100_003 + cycle_idx)
+        mask = info["gear_mask"]
+        reward_sum, episodes, mpg_sum, collisions = 0.0, 0, 0.0, 0
+        for k in range(steps_per_cycle):
+            act = learner.act(obs, mask, deterministic=False)
+            torque_nm = np.clip(act.torque_norm, -1.0, 1.0).astype(np.float64) * torque_scale
+            obs2, reward, term, trunc, info2 = env.step((torque_nm, act.gear_cmd - 1))
+            done = term | trunc
+            next_obs, next_mask = next_state(obs2, info2["gear_mask"], done, info2)
+            replay.add(
+                Transitions(
+                    obs=obs.astype(np.float32),
+                    gear_mask=mask.astype(np.float32),
+                    torque_norm=act.torque_norm,
+                    gear_cmd=act.gear_cmd,
+                    reward=reward.astype(np.float32),
+                    terminal=term,
+                    truncated=trunc | (k == steps_per_cycle - 1),
+                    log_mu_c=act.log_mu_c,
+                    log_mu_d=act.log_mu_d,
+                    next_obs=next_obs,
+                    next_gear_mask=next_mask,
+                )
+            )
+            reward_sum += float(reward.sum())
+            if "episode" in info2:
+                rows = np.flatnonzero(info2["_episode"])
+                episodes += rows.size
+                mpg_sum += float(np.nansum(info2["episode"]["mpg"][rows]))
+                collisions += int(np.nansum(info2["episode"]["collisions"][rows]))
+            obs, mask = obs2, info2["gear_mask"]
+            env_steps += 1
+            if (
+                len(replay) >= preset.replay.min_transitions_to_learn
+                and env_steps % loop.env_steps_per_update == 0
+            ):
+                frozen = learner.num_updates < loop.critic_warmup_updates
+                _set_lr(learner.actor_optimizer, 0.0 if frozen else lcfg.actor_lr)
+                _set_lr(learner.dual_optimizer, 0.0 if frozen else lcfg.dual_lr)
+                last_metrics = learner.update(replay.sample(lcfg.sequences_per_batch))
+                if not all(math.isfinite(v) for v in last_metrics.values()):
+                    bad = {k: v for k, v in last_metrics.items() if not math.isfinite(v)}
+                    raise RuntimeError(f"update {learner.num_updates}: non-finite metrics {bad}")
+            if k % 500 == 499:
+                bar.update(500)
+        bar.update(steps_per_cycle % 500)
+        stats = {
+            "reward": reward_sum / (steps_per_cycle * loop.num_envs),
+            "episodes": episodes,
+            "mpg": mpg_sum / episodes if episodes else math.nan,
+            "collisions": collisions,
+        }
+        evaluate_and_record(cycle_idx, stats)
+    bar.close()
+
+    log(
+        f"done: {run['training_cycles']} cycles, {learner.num_updates} updates, "
+        f"{run['wall_time_s']:.0f} s; best cycle {run['best_cycle']} score {run['best_score']}"
+    )
+    if args.export is not None:
+        best = load_checkpoint(best_path)
+        brun = best["run"]
+        best_learner = Learner.from_state_dict(best["learner"], num_threads=args.threads)
+        meta = PolicyMetadata(
+            torque_scale_nm=float(brun["torque_scale_nm"]),
+            control_period_s=float(brun["control_period_s"]),
+            dbc_sha256=str(brun["dbc_sha256"]),
+            gear_ratios=tuple(brun["gear_ratios"]),
+            final_drive=float(brun["final_drive"]),
+            reward_weights=tuple(brun["reward_weights"]),
+            reward_set=str(brun["reward_set"]),
+            provenance=Provenance(
+                command=str(run["command"]),
+                seed=int(run["seed"]),
+                git_commit=str(run["git_commit"]),
+                wall_time_s=float(run["wall_time_s"]),
+                preset=str(run["preset"]),
+                training_cycles=int(brun["training_cycles"]),
+                training_cycle_names=tuple(run["training_cycle_names"]),
+                learner_updates=int(best_learner.num_updates),
+                export_command=command,
+                export_git_commit=_git_commit(),
+            ),
+        )
+        rep = export_policy(best_learner.actor, args.export, meta)
+        log(
+            f"exported cycle {brun['training_cycles']} ({brun['best_eval']}) to {rep.path} "
+            f"sha256 {rep.sha256[:16]}…, manifest {rep.manifest_path}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
