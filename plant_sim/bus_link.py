@@ -17,7 +17,6 @@ import can
 
 from controller.bus import CanPort
 
-
 #: Longest wait for room in the transmit queue (socketcan, hardware); the remote bus ignores it.
 SEND_TIMEOUT_S = 0.1
 

@@ -264,3 +264,73 @@ def test_usage_errors_name_what_is_wrong(tmp_path, capsys):
     assert "ecoshift hub" in capsys.readouterr().err
     assert main([*args, "--control-period", "0.015"]) == 2
     assert "control_period_s" in capsys.readouterr().err
+
+
+def _random_frames(codec: Codec, n: int, seed: int = 7) -> list[can.Message]:
+    """Frames a node must survive: the controller's IDs (and EEC1, our own) with random payloads,
+    some with a valid counter and checksum, random DLCs, random IDs, 11-bit, remote, error."""
+    from controller import j1939
+
+    rng = np.random.default_rng(seed)
+    names = ["TSC1", "XBR", "TC1", "EcoStatus", "EcoBhvTorque", "EcoBhvGear", "EEC1"]
+    out = []
+    for _ in range(n):
+        r = rng.random()
+        name = names[rng.integers(len(names))]
+        can_id = codec[name].frame_id if r < 0.8 else int(rng.integers(0, 1 << 29))
+        dlc = 8 if rng.random() < 0.85 else int(rng.integers(0, 9))
+        data = bytearray(rng.integers(0, 256, dlc, dtype=np.uint8).tobytes())
+        cm = codec[name]
+        if r < 0.8 and dlc == 8 and cm.fold is not None and rng.random() < 0.5:
+            spec = cm.integrity
+            cnt = cm.layout.signals[cm.counter_index]
+            counter = int(rng.integers(0, spec.counter_modulo))
+            raw = int.from_bytes(data, "little") & ~(0xFF << 56)
+            raw |= counter << cnt.shift
+            data = bytearray(raw.to_bytes(8, "little"))
+            data[7] |= cm.fold(j1939.checksum_sum(can_id, data, counter)) << (
+                cm.checksum_shift - 56
+            )
+        out.append(
+            can.Message(
+                arbitration_id=can_id if rng.random() < 0.97 else can_id & 0x7FF,
+                data=bytes(data),
+                is_extended_id=can_id > 0x7FF,
+                is_remote_frame=bool(rng.random() < 0.01),
+                is_error_frame=bool(rng.random() < 0.01),
+            )
+        )
+    return out
+
+
+def test_random_frames_never_crash_the_node_and_every_frame_is_accounted(tmp_path):
+    from controller.bus import BusConfig, CanPort
+    from plant_sim.can_node import NodeConfig, PlantNode
+
+    channel = f"fuzz-{os.getpid()}"
+    node_bus = can.Bus(interface="virtual", channel=channel)
+    sender = can.Bus(interface="virtual", channel=channel)
+    port = CanPort(node_bus, BusConfig("virtual", channel, None, {}))
+    cycle = write_cycle(tmp_path / "c.csv", [(0, 0), (5, 3), (10, 3)])
+    node = PlantNode(port, load_cycle(str(cycle)), NodeConfig(max_periods=40))
+    frames = _random_frames(node.codec, 10_000)
+    for msg in frames:  # queued before the run: the first period drains them all
+        sender.send(msg)
+    res = node.run()
+    sender.shutdown()
+    port.shutdown()
+    assert res.error is None and res.stats.periods == 40
+    bus = res.bus
+    rej = bus["rejected"]
+    accounted = (
+        sum(bus["received"].values())
+        + sum(sum(rej[k].values()) for k in ("unknown_ids", "bad_length", "bad_checksum"))
+        + sum(rej["bad_counter"].values())
+        + sum(rej["foreign_plant_address"].values())
+        + rej["error_frames"]
+        + rej["remote_frames"]
+    )
+    assert accounted == bus["frames_received"] == len(frames)
+    assert bus["received"]["TSC1"] > 50 and sum(rej["bad_checksum"].values()) > 500
+    assert rej["foreign_plant_address"]["EEC1"] > 500
+    assert np.all(np.isfinite(res.trace["speed_mps"]))
