@@ -214,7 +214,10 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
     assert ctl2.returncode == 0, out + err
     s2 = json.loads((tmp_path / "ctl2.json").read_text())
     assert s2["cycles"] >= 590
-    assert s2["foreign_sa_frames"] > 0  # the replay also carries the first controller's frames
+    # the replay also carries the first controller's frames: our address on a frame we did not
+    # send is an address conflict, latched as FAULT
+    assert s2["foreign_sa_frames"] > 0
+    assert s2["modes"].get("FAULT", 0) > 0 and "ACTIVE" not in s2["modes"]
 
 
 FLOOD = """
@@ -253,9 +256,51 @@ def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_p
     assert ctl.returncode == 0, out + err
     summary = json.loads((tmp_path / "ctl.json").read_text())
     bus = plant["bus"]
-    assert summary["watchdog_handbacks"] == 0
+    assert summary["watchdog_handbacks"] <= 1  # the one when the plant stops at the end
     assert summary["latency_us"]["p99"] < 20_000
     # after the eco switch (1.5 s) and the 1 s healthy entry period the controller kept control
     assert bus["override_periods"] >= bus["periods"] - 40
     assert metrics(plant)["collisions"] == 0
     assert flooded > 24 * 1500  # the flood really ran, at over 1500 frames/s
+
+
+def test_bus_loss_hands_back_and_exits_non_zero_with_flushed_summary(tmp_path):
+    from hub_process import start_hub_process, stop_process
+
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    hub, url = start_hub_process()
+    try:
+        ctl = start_controller(
+            url, "baseline", tmp_path / "ctl.json", "--log", str(tmp_path / "c.log")
+        )
+        plant = subprocess.Popen(
+            cli(
+                "plant",
+                "-i",
+                "remote",
+                "-c",
+                url,
+                "--cycle",
+                cycle,
+                "--realtime",
+                "--no-progress",
+                "--wait-for-controller",
+                "30",
+                "--json",
+                str(tmp_path / "p.json"),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(6)
+    finally:
+        stop_process(hub)  # the bus goes away mid-drive
+    out, err = ctl.communicate(timeout=60)
+    plant.communicate(timeout=60)
+    assert ctl.returncode == 3, out + err
+    assert "handing back" in err or "bus failure" in err
+    summary = json.loads((tmp_path / "ctl.json").read_text())
+    assert summary["exit_code"] == 3 and summary["cycles"] > 10
+    assert (tmp_path / "c.log").stat().st_size > 0  # the log was flushed
+    assert plant.returncode == 1
