@@ -176,7 +176,7 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
     logger = subprocess.Popen(
         [sys.executable, "-m", "can.logger", "-i", "remote", "-c", hub_url, "-f", str(log)]
     )
-    time.sleep(1.0)
+    time.sleep(3.0)  # python-can's logger must be subscribed before the drive starts
     ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
     run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
     ctl.communicate(timeout=60)
@@ -190,7 +190,13 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
     hub2, url2 = start_hub_process()
     try:
         ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "2")
-        time.sleep(1.0)
+        status_id = Codec.load()["EcoStatus"].frame_id
+        with can.Bus(interface="remote", channel=url2) as spy:  # wait until it listens
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                m = spy.recv(0.5)
+                if m is not None and m.arbitration_id == status_id:
+                    break
         player = subprocess.run(
             [
                 sys.executable,
@@ -213,7 +219,10 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
         stop_process(hub2)
     assert ctl2.returncode == 0, out + err
     s2 = json.loads((tmp_path / "ctl2.json").read_text())
-    assert s2["cycles"] >= 590
+    ccvs1 = Codec.load()["CCVS1"].frame_id
+    triggers = sum(1 for m in frames if m.arbitration_id == ccvs1)
+    assert triggers >= 600
+    assert s2["cycles"] >= 0.99 * triggers  # every replayed trigger ran a control cycle
     # the replay also carries the first controller's frames: our address on a frame we did not
     # send is an address conflict, latched as FAULT
     assert s2["foreign_sa_frames"] > 0
