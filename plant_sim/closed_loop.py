@@ -20,18 +20,6 @@ from pathlib import Path
 from controller.bus import add_bus_arguments, socketcan_available
 
 DEFAULT_POLICY = Path(__file__).parents[1] / "policies" / "rl_a.onnx"
-KEYS = (
-    "mpg",
-    "fuel_kg",
-    "l_per_100km",
-    "accel_rmse",
-    "shifts",
-    "shift_overrides",
-    "collisions",
-    "min_gap_m",
-    "distance_km",
-    "duration_s",
-)
 
 
 def _cli(*args: str) -> list[str]:
