@@ -20,7 +20,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("plant_sim.can_node:main", "the simulated truck as a CAN node (lockstep/real time)"),
     "controller": ("controller.run:main", "controller process: ONNX policy + safety supervisor"),
     "evaluate": ("plant_sim.evaluate:main", "evaluate controllers in process on drive cycles"),
+    "train": ("training.train:main", "train MPO + Retrace policies in the batched simulator"),
     "export": ("training.export:main", "write a policy file (ONNX + manifest) from a checkpoint"),
+    "report": ("training.report:main", "Table 2 report: baseline, DP, RL A, RL B (Markdown + PNG)"),
     "decode": (
         "controller.logdecode.cli:decode_main",
         "decode CAN logs (candump/asc/blf/trc/csv, .gz) with a DBC to Parquet/CSV + summary",
@@ -65,10 +67,15 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage())
         return 0
     name, rest = argv[0], argv[1:]
+    target_override = None
+    if name == "evaluate" and any(a == "--report" or a.startswith("--report=") for a in rest):
+        # `ecoshift evaluate --report DIR` is the Table 2 report (training.report)
+        rest = ["--out" if a == "--report" else a.replace("--report=", "--out=") for a in rest]
+        target_override = "training.report:main"
     if name not in COMMANDS:
         print(f"ecoshift: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    target, _ = COMMANDS[name]
+    target = target_override or COMMANDS[name][0]
     module_name, func_name = target.split(":")
     try:
         func = getattr(importlib.import_module(module_name), func_name)
