@@ -17,8 +17,8 @@ Presets
 ``paper``  Table 1 verbatim (plus documented choices for values the paper does not give).
 ``cpu``    Same algorithm and constraints, a smaller batch (32 windows x 16 states = 512 states
            per update) and M = 20 action samples, sized so that a whole training run (warm
-           start, 6 ftp_hudds cycles = 11k updates, per-cycle evaluations) takes under an hour
-           on 2 cores - with the reward-A and reward-B runs side by side, one core each.
+           start, 4-6 ftp_hudds cycles = 7-11k updates, per-cycle evaluations) takes under an
+           hour on 2 cores - with the reward-A and reward-B runs side by side, one core each.
            See :data:`CPU_PRESET_RATIONALE` for the timings it was sized from.
 """
 
@@ -334,9 +334,10 @@ measured 755 ms per update and 5.5 ms per act call (against 155 ms and 0.35 ms w
 the OpenMP pool fighting the simulator for the second core. `ecoshift train` therefore defaults
 to 1 torch thread, and the two shipped runs (reward A and B) train side by side, one core each.
 Budget of one cpu-preset run (see docs/training.md): a training cycle is one pass of 8 trucks
-over ftp_hudds = 29,350 env steps with one update every 16 -> 1,834 updates; measured ~8 min
-per cycle with both runs sharing the machine, so 6 cycles (11,004 updates) plus the warm start
-(~1.5 min) take ~50 min: under the hour on 2 cores, for both policies at once.
+over ftp_hudds = 29,350 env steps with one update every 16 -> 1,834 updates; measured 6.5-8 min
+per cycle with both runs sharing the machine. The shipped runs did 4 cycles (7,337 updates) plus
+the warm start (~2 min) in 28 min each, side by side; 6 cycles take ~45 min: under the hour on
+2 cores, for both policies at once.
 The window stays 15 steps (Table 1's Retrace horizon, which sets the critic's bias/variance);
 the batch and M (acme's default of 20) shrink instead. The actor lr is raised to 1e-4 (acme's
 and tonic's order) because with ~10^4 updates the Table 1 rate of 1e-5 barely moves the policy,

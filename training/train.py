@@ -145,6 +145,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic-warmup-updates", type=int, help="critic-only updates at the start")
     p.add_argument("--bc-steps", type=int, help="behaviour-cloning steps of the warm start")
     p.add_argument("--baseline-seed-steps", type=int, help="baseline env steps into the replay")
+    p.add_argument(
+        "--epsilon-gear",
+        type=float,
+        help="override the preset's M-step KL bound on the gear head (epsilon_d)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -289,6 +294,8 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     steps_per_cycle = env.model.num_steps
     torque_scale = float(env.wheel_torque_max_nm)
     lcfg = preset.learner
+    if args.epsilon_gear is not None:
+        lcfg = dataclasses.replace(lcfg, epsilon_gear=args.epsilon_gear)
     replay = SequenceReplay(
         loop.num_envs, preset.replay.capacity_transitions, lcfg.retrace_steps, seed=args.seed
     )
@@ -304,6 +311,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             ("reward_set", args.reward),
             ("seed", args.seed),
             ("loop", dataclasses.asdict(loop)),
+            ("learner_config", lcfg.to_dict()),
             ("training_cycle_names", [train_cycle.name]),
         ):
             if run.get(key) != want:
@@ -366,6 +374,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             "training_cycle_names": [train_cycle.name],
             "eval_cycle_name": eval_cycle.name,
             "loop": dataclasses.asdict(loop),
+            "learner_config": lcfg.to_dict(),
             "env_steps": 0,
             "baseline_eval_mpg": float(baseline_eval.mpg),
             "baseline_eval_accel_rmse": float(baseline_eval.accel_rmse),
