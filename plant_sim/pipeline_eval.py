@@ -86,13 +86,101 @@ class PipelineRun:
     trace: dict[str, np.ndarray]
 
 
+class CodecLink:
+    """The bus without the transport: the plant node's frames, encoded and decoded.
+
+    Each period the plant's outputs become the sensor burst of ``docs/closed_loop.md`` (the
+    node's own :class:`plant_sim.frames.SensorEncoder`, EEC3 every 250 ms and EC1 every 5 s of
+    sim time, as ``plant_sim.can_node`` sends them), the controller decodes them with its own
+    :class:`controller.run.BusInputs`, and its command frames (``controller.run.CommandEncoder``)
+    are decoded and applied as the node applies them. So a policy sees exactly the quantised
+    values it sees on the bus.
+    """
+
+    def __init__(self, eco_at_s: float = ECO_ENABLE_AT_S):
+        from controller.codec import Codec
+        from controller.engine_map import load_engine_map
+        from controller.run import BusInputs, CommandEncoder
+        from plant_sim.can_node import EC1_PERIOD_S, EEC3_PERIOD_S, _Schedule
+        from plant_sim.frames import SensorEncoder
+
+        self.codec = Codec.load()
+        self.plant_codec = Codec.load()
+        self.enc = SensorEncoder(self.plant_codec, load_engine_map())
+        self.inputs = BusInputs(self.codec)
+        self.commands = CommandEncoder(self.plant_codec, 0)
+        self.eco_at_s = eco_at_s
+        self._eec3 = _Schedule(EEC3_PERIOD_S)
+        self._ec1 = _Schedule(EC1_PERIOD_S)
+        self.friction_nm = 0.0
+        self._friction_pct = 0
+
+    def _ingest(self, can_id: int, data: bytes, stamp_s: float) -> None:
+        import can
+
+        msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
+        self.inputs.ingest(msg, stamp_s)
+
+    def readings(self, out: PlantOutputs, now_s: float) -> Readings:
+        from plant_sim.frames import BURST_ORDER
+
+        enc, ids, stamp = self.enc, self.plant_codec, now_s
+        for name in BURST_ORDER:
+            if name == "EEC3":
+                if not self._eec3.due(out.time_s):
+                    continue
+                self._friction_pct = enc.friction_pct_on_bus(out.nominal_friction_torque_nm)
+                self.friction_nm = enc.friction_nm_of_pct(self._friction_pct)
+                data = enc.eec3(self._friction_pct)
+            elif name == "EC1":
+                if self._ec1.due(out.time_s):
+                    for can_id, frame in enc.ec1_frames():
+                        self._ingest(can_id, frame, stamp)
+                continue
+            elif name == "EEC1":
+                data = enc.eec1(out, self.friction_nm)
+            elif name == "EcoSwitches":
+                data = enc.eco_switches(out.time_s + 1e-9 >= self.eco_at_s)
+            else:
+                data = enc.encode(name, out)
+            self._ingest(ids[name].frame_id, data, stamp)
+        return self.inputs.readings(now_s)
+
+    def command(self, cmd: sv.Command, out: PlantOutputs) -> ActuatorCommand:
+        from plant_sim.frames import actuator_command as node_command
+        from plant_sim.frames import interpret_tc1, interpret_tsc1, interpret_xbr
+
+        c = self.plant_codec
+        frames = (self.commands.tsc1(cmd), self.commands.xbr(cmd), self.commands.tc1(cmd))
+        d = {m.name: m for m in (c.decode(i, data) for i, data in frames)}
+        tsc1 = interpret_tsc1(d["TSC1"])
+        xbr = interpret_xbr(d["XBR"])
+        return node_command(
+            tsc1 if tsc1[1] is not None else None,
+            xbr if xbr[1] is not None else None,
+            interpret_tc1(d["TC1"]),
+            drivers_demand_nm=out.drivers_demand_engine_torque_nm,
+            friction_nm_bus=self.friction_nm,
+            encoder=self.enc,
+        )
+
+
 def run_pipeline(
-    pipeline: ControlPipeline, cycle: str | Cycle, seed: int | None = None
+    pipeline: ControlPipeline,
+    cycle: str | Cycle,
+    seed: int | None = None,
+    through_codec: bool = True,
 ) -> PipelineRun:
-    """Drive one cycle with the pipeline in control; returns metrics, mode counts and a trace."""
+    """Drive one cycle with the pipeline in control; returns metrics, mode counts and a trace.
+
+    ``through_codec`` (default) passes every value through the frames as on the bus
+    (:class:`CodecLink`); ``False`` hands the controller the plant's exact values.
+    """
     cyc = load_cycle(cycle) if isinstance(cycle, str) else cycle
     plant = SingleVehiclePlant(cyc, seed=seed)
     out = plant.reset()
+    link = CodecLink() if through_codec else None
+    n_cycle = 0
     modes: dict[str, int] = {}
     keys = (
         "time_s",
@@ -107,9 +195,16 @@ def run_pipeline(
     )
     trace: dict[str, list] = {k: [] for k in keys}
     while not plant.done:
-        res = pipeline.cycle(readings_from_outputs(out))
+        if link is None:
+            res = pipeline.cycle(readings_from_outputs(out))
+            command = actuator_command(res.command, out.nominal_friction_torque_nm)
+        else:
+            # the controller's clock: one control period per trigger, as in controller/run.py
+            n_cycle += 1
+            res = pipeline.cycle(link.readings(out, n_cycle * pipeline.limits.control_period_s))
+            command = link.command(res.command, out)
         modes[res.command.mode.name] = modes.get(res.command.mode.name, 0) + 1
-        out = plant.step(actuator_command(res.command, out.nominal_friction_torque_nm))
+        out = plant.step(command)
         trace["time_s"].append(out.time_s)
         trace["speed_mps"].append(out.wheel_speed_mps)
         trace["accel_des_mps2"].append(out.accel_des_mps2)

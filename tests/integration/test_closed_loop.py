@@ -313,3 +313,26 @@ def test_bus_loss_hands_back_and_exits_non_zero_with_flushed_summary(tmp_path):
     assert summary["exit_code"] == 3 and summary["cycles"] > 10
     assert (tmp_path / "c.log").stat().st_size > 0  # the log was flushed
     assert plant.returncode == 1
+
+
+def test_demo_main_command_runs_the_shipped_policy_over_the_bus(tmp_path):
+    """The README's main command, on a short cycle: hub, plant and controller processes."""
+    cycle = str(write_short_cycle(tmp_path / "short.csv"))
+    r = subprocess.run(
+        cli("demo", "--cycle", cycle, "--json", str(tmp_path / "demo.json")),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "over the bus" in r.stdout and "baseline (in process)" in r.stdout
+    doc = json.loads((tmp_path / "demo.json").read_text())
+    assert doc["controller"]["modes"].get("ACTIVE", 0) > 0.9 * doc["controller"]["cycles"]
+    bus = metrics(doc["plant"])
+    assert bus["collisions"] == 0
+    # the same policy file evaluated in process (ecoshift evaluate) agrees within 1 %
+    policy = str(Path(__file__).parents[2] / "policies" / "rl_a.onnx")
+    (res,) = evaluate(policy, [cycle], PlantParams())
+    for k in KEYS:
+        assert bus[k] == pytest.approx(getattr(res.metrics, k), rel=0.01), k
+    assert abs(bus["shifts"] - res.metrics.shifts) <= 1
