@@ -20,7 +20,7 @@ Conventions:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -277,17 +277,3 @@ class ControlPipeline:
             foreign_sa_frame=r.foreign_sa_frame,
             loop_overrun=r.loop_overrun,
         )
-
-
-def with_now(r: Readings, now_s: float, age_add_s: float) -> Readings:
-    """The same readings ``age_add_s`` later (for ticks between bus updates)."""
-
-    def older(x):
-        return None if x is None else Reading(x.value, x.age_s + age_add_s, x.status)
-
-    changes = {
-        f: older(getattr(r, f))
-        for f in r.__dataclass_fields__
-        if isinstance(getattr(r, f), Reading)
-    }
-    return replace(r, now_s=now_s, **changes)

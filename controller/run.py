@@ -335,19 +335,8 @@ class Controller:
 
     def watchdog(self, wall_since_trigger_s: float) -> None:
         """No trigger for too long: age everything by the wall time and let the supervisor act."""
+        # ages on the control clock advanced by the wall time without a trigger
         r = self.inputs.readings(self.now_s + wall_since_trigger_s)
-        aged = {
-            f: sv.Reading(
-                getattr(r, f).value,
-                getattr(r, f).age_s + wall_since_trigger_s,
-                getattr(r, f).status,
-            )
-            for f in r.__dataclass_fields__
-            if isinstance(getattr(r, f), sv.Reading)
-        }
-        from dataclasses import replace
-
-        r = replace(r, **aged)
         was = self.command.mode
         self.command = self.pipeline.tick(r)
         if self.command.mode is not was:
