@@ -20,7 +20,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "plant": ("plant_sim.can_node:main", "the simulated truck as a CAN node (lockstep/real time)"),
     "controller": ("controller.run:main", "controller process: ONNX policy + safety supervisor"),
     "evaluate": ("plant_sim.evaluate:main", "evaluate controllers in process on drive cycles"),
-    "train": ("training.train:main", "train MPO + Retrace policies in the batched simulator"),
+    "train": ("training.train:main", "train MPO + Retrace in the simulator, or --from-logs LOG..."),
+    "collect": (
+        "training.collect:main",
+        "drive plant + exploring controller on the bus; keep logs",
+    ),
+    "collect-train": (
+        "training.offline:iterate_main",
+        "rounds of collect, train from logs, export",
+    ),
     "export": ("training.export:main", "write a policy file (ONNX + manifest) from a checkpoint"),
     "report": ("training.report:main", "Table 2 report: baseline, DP, RL A, RL B (Markdown + PNG)"),
     "decode": (
@@ -72,6 +80,8 @@ def main(argv: list[str] | None = None) -> int:
         # `ecoshift evaluate --report DIR` is the Table 2 report (training.report)
         rest = ["--out" if a == "--report" else a.replace("--report=", "--out=") for a in rest]
         target_override = "training.report:main"
+    if name == "train" and any(a == "--from-logs" or a.startswith("--from-logs=") for a in rest):
+        target_override = "training.offline:main"  # offline training from CAN logs
     if name not in COMMANDS:
         print(f"ecoshift: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
