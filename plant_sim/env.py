@@ -73,6 +73,17 @@ EPISODE_KEYS = (
 )
 
 
+def signals_from_state(state: np.ndarray) -> VehicleSignals:
+    """The measured signals of :class:`VehicleSignals` from state rows (env and single vehicle)."""
+    clutch = state["clutch_state"]
+    return VehicleSignals(
+        grade_rad=state["grade_rad"].copy(),
+        engine_speed_rpm=state["engine_speed_rpm"].copy(),
+        shift_in_process=clutch == CLUTCH_OPEN,
+        clutch_engaged=clutch == CLUTCH_CLOSED,
+    )
+
+
 class ActionError(ValueError):
     """An action batch has the wrong shape or invalid values."""
 
@@ -202,14 +213,7 @@ class VecPlantEnv:
 
     def signals(self) -> VehicleSignals:
         """Measured signals for rule-based policies (grade, engine speed, shift/clutch)."""
-        st = self._state
-        clutch = st["clutch_state"]
-        return VehicleSignals(
-            grade_rad=st["grade_rad"].copy(),
-            engine_speed_rpm=st["engine_speed_rpm"].copy(),
-            shift_in_process=clutch == CLUTCH_OPEN,
-            clutch_engaged=clutch == CLUTCH_CLOSED,
-        )
+        return signals_from_state(self._state)
 
     @property
     def state(self) -> np.ndarray:

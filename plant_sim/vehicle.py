@@ -40,13 +40,13 @@ from controller.policy_api import VehicleSignals
 from plant_sim.cycles import Cycle, load_cycle
 from plant_sim.driver import make_lead_knots
 from plant_sim.dynamics import (
-    CLUTCH_CLOSED,
     CLUTCH_OPEN,
     CLUTCH_SLIPPING,
     STATE_DTYPE,
     actuator_kernel,
     reset_kernel,
 )
+from plant_sim.env import signals_from_state
 from plant_sim.metrics import RunMetrics, metrics_from_state
 from plant_sim.model import PlantModel
 from plant_sim.params import PlantParams
@@ -306,14 +306,7 @@ class SingleVehiclePlant:
 
     # -------------------------------------------------------------- helpers
     def _signals(self) -> VehicleSignals:
-        st = self._state
-        clutch = st["clutch_state"]
-        return VehicleSignals(
-            grade_rad=st["grade_rad"].copy(),
-            engine_speed_rpm=st["engine_speed_rpm"].copy(),
-            shift_in_process=clutch == CLUTCH_OPEN,
-            clutch_engaged=clutch == CLUTCH_CLOSED,
-        )
+        return signals_from_state(self._state)
 
     def _driver_demand(self) -> DriverDemand:
         self._write_observation()

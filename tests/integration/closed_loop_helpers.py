@@ -7,24 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+from cycle_files import write_trapezoid_cycle
+
 
 def write_short_cycle(path: Path, cruise_mps: float = 14.0) -> Path:
     """60 s: 5 s idle, accelerate 20 s, cruise 15 s, brake 15 s, 5 s idle."""
-    rows = ["time_s,speed_mps"]
-    for t in range(61):
-        if t < 5:
-            v = 0.0
-        elif t < 25:
-            v = cruise_mps * (t - 5) / 20
-        elif t < 40:
-            v = cruise_mps
-        elif t < 55:
-            v = cruise_mps * (55 - t) / 15
-        else:
-            v = 0.0
-        rows.append(f"{t},{v:.6f}")
-    path.write_text("\n".join(rows) + "\n")
-    return path
+    return write_trapezoid_cycle(path, 5, 20, 15, 15, 5, cruise_mps)
 
 
 def cli(*args: str) -> list[str]:
@@ -81,18 +69,4 @@ def metrics(plant_json: dict) -> dict:
 
 def write_tiny_cycle(path: Path, cruise_mps: float = 10.0) -> Path:
     """20 s for real-time tests: 2 s idle, 8 s accelerate, 5 s cruise, 4 s brake, 1 s idle."""
-    rows = ["time_s,speed_mps"]
-    for t in range(21):
-        if t < 2:
-            v = 0.0
-        elif t < 10:
-            v = cruise_mps * (t - 2) / 8
-        elif t < 15:
-            v = cruise_mps
-        elif t < 19:
-            v = cruise_mps * (19 - t) / 4
-        else:
-            v = 0.0
-        rows.append(f"{t},{v:.6f}")
-    path.write_text("\n".join(rows) + "\n")
-    return path
+    return write_trapezoid_cycle(path, 2, 8, 5, 4, 1, cruise_mps)

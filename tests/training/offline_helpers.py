@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from cycle_files import write_trapezoid_cycle
 
 from controller.drivetrain import kinematic_engine_speed_rpm
 from controller.vehicle_spec import VehicleSpec
@@ -16,21 +17,7 @@ from training.networks import Actor
 
 def write_short_cycle(path: Path, cruise_mps: float = 12.0) -> Path:
     """40 s: 3 s idle, accelerate 15 s, cruise 10 s, brake 10 s, 2 s idle."""
-    rows = ["time_s,speed_mps"]
-    for t in range(41):
-        if t < 3:
-            v = 0.0
-        elif t < 18:
-            v = cruise_mps * (t - 3) / 15
-        elif t < 28:
-            v = cruise_mps
-        elif t < 38:
-            v = cruise_mps * (38 - t) / 10
-        else:
-            v = 0.0
-        rows.append(f"{t},{v:.6f}")
-    path.write_text("\n".join(rows) + "\n")
-    return path
+    return write_trapezoid_cycle(path, 3, 15, 10, 10, 2, cruise_mps)
 
 
 def drivable_policy(path: Path, steps: int = 300, std: float = 0.02, seed: int = 0) -> Path:
