@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from plant_sim.cycles import Cycle, CycleError, load_cycle, shipped_cycle_names
-from plant_sim.metrics import JSON_KEYS
+from plant_sim.metrics import JSON_KEYS, operating_points
 from plant_sim.params import PlantParams
 from plant_sim.road import GradeProfile, GradeProfileError, load_grade_profile
 from plant_sim.rollout import PolicyError, RunResult, make_policy, run_dp, run_policy
@@ -132,8 +132,12 @@ def run_policy_file(path: str, cycle: Cycle) -> RunResult:
         raise PolicyError(str(exc)) from exc
     run = run_pipeline(pipeline, cycle)
     extras = {f"mode_{k.lower()}_steps": v for k, v in run.modes.items()}
+    tr = run.trace
+    ops = operating_points(
+        tr["engine_speed_rpm"], tr["engine_torque_nm"], tr["fuel_rate_gps"], pipeline.engine_map
+    )
     return RunResult(
-        cycle.name, Path(path).stem, run.metrics, run.trace, {}, extras, time.perf_counter() - start
+        cycle.name, Path(path).stem, run.metrics, tr, ops, extras, time.perf_counter() - start
     )
 
 

@@ -188,10 +188,13 @@ def run_pipeline(
         "accel_des_mps2",
         "accel_mps2",
         "gear",
+        "selected_gear",
         "engine_speed_rpm",
         "engine_torque_nm",
-        "wheel_torque_nm",
+        "wheel_torque_cmd_nm",
+        "brake_torque_nm",
         "fuel_rate_gps",
+        "lead_speed_mps",
     )
     trace: dict[str, list] = {k: [] for k in keys}
     while not plant.done:
@@ -210,10 +213,13 @@ def run_pipeline(
         trace["accel_des_mps2"].append(out.accel_des_mps2)
         trace["accel_mps2"].append(out.longitudinal_accel_mps2)
         trace["gear"].append(out.current_gear)
+        trace["selected_gear"].append(out.selected_gear)
         trace["engine_speed_rpm"].append(out.engine_speed_rpm)
         trace["engine_torque_nm"].append(out.actual_engine_torque_nm)
-        trace["wheel_torque_nm"].append(
+        trace["wheel_torque_cmd_nm"].append(
             float("nan") if res.action is None else float(res.action.wheel_torque_nm[0])
         )
+        trace["brake_torque_nm"].append(out.brake_torque_nm)
         trace["fuel_rate_gps"].append(out.fuel_rate_gps)
+        trace["lead_speed_mps"].append(out.lead_speed_mps)
     return PipelineRun(plant.metrics(), modes, {k: np.asarray(v) for k, v in trace.items()})

@@ -4,9 +4,11 @@
                     [--policy-a policies/rl_a.onnx] [--policy-b policies/rl_b.onnx]
 
 Everything runs in process, one truck, no lead randomisation, collisions counted (the run drives
-on), through ``plant_sim.rollout.run_policy`` — the code ``ecoshift evaluate`` uses — and the
-policy files through :class:`controller.policy.OnnxPolicy` (manifest and SHA-256 verified,
-deterministic: mean torque, most probable gear), i.e. exactly what the controller process runs.
+on). The baseline and the DP oracle run through ``plant_sim.rollout``; the policy files run
+through ``plant_sim.evaluate.run_policy_file`` — the code ``ecoshift evaluate --controller P.onnx``
+uses: :class:`controller.policy.OnnxPolicy` (manifest and SHA-256 verified, deterministic: mean
+torque, most probable gear), the actuation split, the supervisor (``paper`` limits) and the codec,
+i.e. exactly what the controller process does on the bus.
 
 Writes into ``--out``:
 
@@ -133,6 +135,7 @@ def build_report(
 
     from controller.policy import OnnxPolicy
     from plant_sim.cycles import load_cycle
+    from plant_sim.evaluate import run_policy_file
     from plant_sim.params import PlantParams
     from plant_sim.rollout import make_policy, run_dp, run_policy
 
@@ -154,7 +157,8 @@ def build_report(
         elif key == "dp":
             res = run_dp(cyc, params)
         else:
-            res = run_policy(pol_objs[key], cyc, params)
+            # the policy file through the controller's own chain, as `ecoshift evaluate` runs it
+            res = run_policy_file(str(policies[key]), cyc)
         results.setdefault(cyc.name, {})[key] = res
     bar.close()
     for cyc in loaded:
