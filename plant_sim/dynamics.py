@@ -50,6 +50,7 @@ from controller.actuation import (
     split_wheel_torque,
     xbr_accel_to_brake_torque,
 )
+from controller.baseline import STANDSTILL_SPEED_MPS
 from controller.drivetrain import RAD_S_TO_RPM, shift_feasibility
 from controller.engine_map import CUTOFF_TOLERANCE_NM
 from controller.pedals import accel_to_pedals, pedals_to_accel
@@ -150,6 +151,7 @@ PARAM_DTYPE = np.dtype(
         ("w_shift", np.float64),
         ("w_reserve", np.float64),
         ("terminate_on_collision", np.int64),
+        ("driver_brake_authority", np.int64),  # env: the supervisor's brake rules (see below)
     ]
 )
 
@@ -563,6 +565,48 @@ def split_wheel_torque_at(st, wheel_torque_nm, ratios, motoring, p):
     return engine, _xbr_to_brake(xbr, p.nominal_mass_kg, p.wheel_radius_m)
 
 
+@_inline
+def driver_wheel_torque_at(st, meff, p):
+    """The driver's (baseline's) wheel torque for the current A_des: the inverse dynamics of
+    ``controller.baseline.baseline_wheel_torque_nm`` with the kernel's vehicle, in the selected
+    gear as the observation reports it. What "no brake override" applies on the CAN node."""
+    engaged = 1 if st.clutch_state == CLUTCH_CLOSED else 0
+    a = st.accel_des_mps2
+    v = st.speed_mps
+    rolling = 1.0 if (v > STANDSTILL_SPEED_MPS or a > 0.0) else 0.0
+    force = _road_load(
+        v,
+        st.grade_rad,
+        rolling,
+        p.mass_kg,
+        p.gravity_mps2,
+        p.rolling_coefficient,
+        p.air_density_kgpm3,
+        p.drag_area_m2,
+    )
+    return p.wheel_radius_m * (meff[st.target_gear - 1, engaged] * a + force)
+
+
+@_inline
+def apply_brake_authority(st, engine, brake, meff, ratios, motoring, p):
+    """The supervisor's brake rules (``paper`` limits) applied to a policy's split, so a policy
+    trained here meets the authority it has on the bus:
+
+    * accelerator pressed: no service-brake demand of the controller's (XBR is not sent);
+    * brake pedal pressed: the driver's pedal brakes (XBR is not sent) and the engine torque
+      may not exceed the driver's demand (no positive authority while the driver brakes);
+    * otherwise the policy's split stands.
+    """
+    if st.brake_pedal_pct > 0.0:
+        e_drv, b_drv = split_wheel_torque_at(
+            st, driver_wheel_torque_at(st, meff, p), ratios, motoring, p
+        )
+        return min(engine, e_drv), b_drv
+    if st.accel_pedal_pct > 0.0:
+        return engine, 0.0
+    return engine, brake
+
+
 # ------------------------------------------------------------------------------- kernels
 @_jit
 def reset_kernel(state, rows, params, tables, knots, obs_out, mask_out):
@@ -627,6 +671,7 @@ def _env_step_loop(
     taken inside the loop because a record captured by a parallel loop does not lower.
     """
     ratios = tables[T_RATIOS]
+    meff = tables[T_MEFF]
     full_load = tables[T_FULL_LOAD]
     motoring = tables[T_MOTORING]
     for i in numba.prange(state.shape[0]):
@@ -635,6 +680,8 @@ def _env_step_loop(
         t_max = p.reward_wheel_torque_max_nm
         torque = min(max(wheel_torque_nm[i], -t_max), t_max)
         engine, brake = split_wheel_torque_at(st, torque, ratios, motoring, p)
+        if p.driver_brake_authority:
+            engine, brake = apply_brake_authority(st, engine, brake, meff, ratios, motoring, p)
         accel_des = st.accel_des_mps2
         selected = st.target_gear
         advance_vehicle(st, engine, brake, gear_cmd[i], p, tables, knots, i)

@@ -142,6 +142,7 @@ class PlantModel:
             "w_shift": reward.weights[3],
             "w_reserve": reward.weights[4],
             "terminate_on_collision": int(bool(terminate_on_collision)),
+            "driver_brake_authority": int(bool(params.driver_brake_authority)),
         }
         missing = set(PARAM_DTYPE.names) - set(values)
         if missing:  # a new PARAM_DTYPE field must be filled here

@@ -106,6 +106,12 @@ class PlantParams:
     (0.8 g, a dry-road friction limit): max brake torque = m * a * r_w."""
     initial_gap_m: float = 2.0
     """Bumper-to-bumper gap to the lead at the start, both at rest (default: the jam gap)."""
+    driver_brake_authority: bool = True
+    """Env only (wheel-torque actions): apply the controller supervisor's brake rules to the
+    policy's split, as on the bus — the driver's pedal brakes whenever it is pressed (the policy
+    may then only lower the engine torque), and the policy may not brake while the accelerator
+    is pressed. False gives the policy's wheel torque full braking authority (the paper's
+    simulation). See ``plant_sim.dynamics.apply_brake_authority``."""
 
     def __post_init__(self) -> None:
         _positive(

@@ -14,6 +14,7 @@ from controller.engine_map import DIESEL_DENSITY_KG_PER_L, load_engine_map
 from controller.pedals import PedalMap
 from plant_sim.cycles import Cycle, load_cycle
 from plant_sim.env import VecPlantEnv
+from plant_sim.params import PlantParams
 from plant_sim.vehicle import (
     ActuatorCommand,
     CommandError,
@@ -68,7 +69,14 @@ def _command_for(plant: SingleVehiclePlant, torque: float, gear: int) -> Actuato
 def test_single_vehicle_stepping_equals_the_batched_env_with_n_1():
     rng = np.random.default_rng(3)
     baseline = BaselineController()
-    env = VecPlantEnv(1, "hudds", terminate_on_collision=False, autoreset=False)
+    # the raw split on both sides: the env's supervisor brake rules off (tested on their own)
+    env = VecPlantEnv(
+        1,
+        "hudds",
+        PlantParams(driver_brake_authority=False),
+        terminate_on_collision=False,
+        autoreset=False,
+    )
     plant = SingleVehiclePlant("hudds")
     obs, info = env.reset(seed=0)
     plant.reset(seed=0)
@@ -87,7 +95,13 @@ def test_single_vehicle_stepping_equals_the_batched_env_with_n_1():
 def test_batched_rows_equal_independent_single_vehicles():
     rng = np.random.default_rng(11)
     baseline = BaselineController()
-    env = VecPlantEnv(3, "nycc", terminate_on_collision=False, autoreset=False)
+    env = VecPlantEnv(
+        3,
+        "nycc",
+        PlantParams(driver_brake_authority=False),
+        terminate_on_collision=False,
+        autoreset=False,
+    )
     plants = [SingleVehiclePlant("nycc") for _ in range(3)]
     obs, info = env.reset(seed=0)
     for p in plants:

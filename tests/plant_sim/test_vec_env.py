@@ -11,8 +11,12 @@ from gymnasium.utils.env_checker import check_env
 from plant_sim.cycles import Cycle
 from plant_sim.env import ActionError, VecPlantEnv
 from plant_sim.gym_env import TruckEnv
+from plant_sim.params import PlantParams
 
 HOLD = np.zeros(1, np.int64)
+#: The policy's torque with full braking authority: with the supervisor's brake rules (the
+#: default) the driver's pedal brakes and no policy can drive into the lead.
+FULL_AUTHORITY = PlantParams(driver_brake_authority=False)
 
 
 def short_cycle(duration_s: float = 3.0, speed: float = 2.0) -> Cycle:
@@ -56,7 +60,7 @@ def test_truncation_at_cycle_end_with_same_step_autoreset():
 
 
 def test_collision_terminates_and_only_that_row_is_reset():
-    env = VecPlantEnv(2, stop_cycle())
+    env = VecPlantEnv(2, stop_cycle(), FULL_AUTHORITY)
     env.reset(seed=0)
     torque = np.array([40000.0, 0.0])  # vehicle 0 floors it into the stopping lead
     for _ in range(600):
@@ -70,7 +74,9 @@ def test_collision_terminates_and_only_that_row_is_reset():
 
 
 def test_evaluation_mode_counts_collisions_and_drives_on():
-    env = VecPlantEnv(1, stop_cycle(), terminate_on_collision=False, autoreset=False)
+    env = VecPlantEnv(
+        1, stop_cycle(), FULL_AUTHORITY, terminate_on_collision=False, autoreset=False
+    )
     env.reset(seed=0)
     for _ in range(600):
         _obs, _r, term, trunc, _info = env.step((np.array([40000.0]), HOLD))
