@@ -166,6 +166,10 @@ class ControlPipeline:
         self.model_verified = model_verified
         self.state = sv.initial_state()
         self.seq = 0
+        self.cycles = 0
+        """Control cycles run so far (the gear decision clock)."""
+        self.gear_decision_steps = int(getattr(policy, "gear_decision_steps", 1))
+        """The policy's gear decision period in control cycles (its metadata; 1 = every cycle)."""
         self._last = {"v": 0.0, "a": 0.0, "acc": 0.0, "brk": 0.0, "gear": 1.0, "cur": 1.0}
         self._last.update({"rpm": 600.0, "grade": 0.0, "fric": 0.0})
 
@@ -193,6 +197,8 @@ class ControlPipeline:
         mask = dt.feasible_shift_mask(
             np.array([last["v"]]), np.array([gear]), np.array([shifting])
         ).reshape(1, 3)
+        if self.cycles % self.gear_decision_steps:
+            mask[:, [0, 2]] = False  # not one of the policy's gear decision cycles: hold only
         signals = VehicleSignals(
             grade_rad=np.array([last["grade"]]),
             engine_speed_rpm=np.array([last["rpm"]]),
@@ -238,6 +244,7 @@ class ControlPipeline:
 
     def cycle(self, r: Readings, run_policy: bool = True) -> CycleResult:
         obs, mask, signals = self.observe(r)
+        self.cycles += 1
         action = proposal = None
         # Without EC1's reference torque no torque request can be expressed: no proposal, so
         # the supervisor stays (or goes) passive for this cycle instead of judging a NaN.

@@ -137,6 +137,7 @@ class OnnxPolicy:
         self.metadata = self._check_model(path, model_bytes)
         self.torque_scale_nm = float(self.metadata["torque_scale_nm"])
         self.control_period_s = float(self.metadata["control_period_s"])
+        self.gear_decision_steps = int(self.metadata.get("gear_decision_steps", 1))
         self.gear_ratios = tuple(float(r) for r in self.metadata["gear_ratios"])
         try:
             self._sess = _session(model_bytes)
@@ -218,6 +219,9 @@ class OnnxPolicy:
             )
         if not (float(meta["torque_scale_nm"]) > 0 and float(meta["control_period_s"]) > 0):
             raise PolicyError(f"{path}: torque_scale_nm and control_period_s must be positive")
+        k = meta.get("gear_decision_steps", 1)
+        if not (isinstance(k, int) and not isinstance(k, bool) and k >= 1):
+            raise PolicyError(f"{path}: metadata gear_decision_steps={k!r} must be an int >= 1")
         return meta
 
     def _self_test(self) -> None:

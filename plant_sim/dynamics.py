@@ -152,6 +152,7 @@ PARAM_DTYPE = np.dtype(
         ("w_reserve", np.float64),
         ("terminate_on_collision", np.int64),
         ("driver_brake_authority", np.int64),  # env: the supervisor's brake rules (see below)
+        ("gear_decision_steps", np.int64),  # env: shifts allowed every k-th step (mask)
     ]
 )
 
@@ -544,6 +545,9 @@ def write_observation(st, i, obs_out, mask_out, ratios, p):
         p.idle_speed_rpm,
         p.max_speed_rpm,
     )
+    if p.gear_decision_steps > 1 and st.step % p.gear_decision_steps != 0:
+        down_ok = False  # not a gear decision step of the policy: hold only
+        up_ok = False
     mask_out[i, 0] = down_ok
     mask_out[i, 1] = True
     mask_out[i, 2] = up_ok

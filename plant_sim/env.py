@@ -115,6 +115,7 @@ class VecPlantEnv:
         parallel: bool = False,
         seed: int | None = None,
         engine_map: EngineMap | None = None,
+        gear_decision_steps: int = 1,
     ) -> None:
         if not (isinstance(num_envs, (int, np.integer)) and num_envs >= 1):
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -128,7 +129,9 @@ class VecPlantEnv:
             reward=_resolve_reward(reward),
             engine_map=engine_map,
             terminate_on_collision=terminate_on_collision,
+            gear_decision_steps=gear_decision_steps,
         )
+        self.gear_decision_steps = int(gear_decision_steps)
         self.randomize_lead = bool(randomize_lead)
         self.autoreset = bool(autoreset)
         self._kernel = env_step_kernel_parallel if parallel else env_step_kernel

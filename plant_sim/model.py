@@ -68,8 +68,17 @@ class PlantModel:
         reward: RewardConfig | None = None,
         engine_map: EngineMap | None = None,
         terminate_on_collision: bool = True,
+        gear_decision_steps: int = 1,
     ) -> PlantModel:
-        """Assemble the kernel inputs (cheap; do it once per environment)."""
+        """Assemble the kernel inputs (cheap; do it once per environment).
+
+        ``gear_decision_steps`` k > 1 masks shift commands except on every k-th control step of
+        an episode (steps 0, k, 2k, ...): the gear decision period of a policy
+        (``controller.pipeline.ControlPipeline`` applies the same rule on the bus)."""
+        if not (isinstance(gear_decision_steps, (int, np.integer)) and gear_decision_steps >= 1):
+            raise ValueError(
+                f"gear_decision_steps must be an int >= 1, got {gear_decision_steps!r}"
+            )
         grade = GradeProfile.flat() if grade is None else grade
         reward = RewardConfig() if reward is None else reward
         emap = load_engine_map() if engine_map is None else engine_map
@@ -143,6 +152,7 @@ class PlantModel:
             "w_reserve": reward.weights[4],
             "terminate_on_collision": int(bool(terminate_on_collision)),
             "driver_brake_authority": int(bool(params.driver_brake_authority)),
+            "gear_decision_steps": int(gear_decision_steps),
         }
         missing = set(PARAM_DTYPE.names) - set(values)
         if missing:  # a new PARAM_DTYPE field must be filled here

@@ -91,10 +91,22 @@ def run_policy(
     *,
     grade: GradeProfile | None = None,
     record_trace: bool = True,
+    gear_decision_steps: int = 1,
 ) -> RunResult:
-    """Drive one vehicle through ``cycle`` with ``policy`` and collect metrics (and a trace)."""
+    """Drive one vehicle through ``cycle`` with ``policy`` and collect metrics (and a trace).
+
+    ``gear_decision_steps``: the policy's gear decision period in control steps (shifts masked
+    in between), as its policy file declares it; 1 = every step."""
     start = time.perf_counter()
-    env = VecPlantEnv(1, cycle, params, grade=grade, terminate_on_collision=False, autoreset=False)
+    env = VecPlantEnv(
+        1,
+        cycle,
+        params,
+        grade=grade,
+        terminate_on_collision=False,
+        autoreset=False,
+        gear_decision_steps=gear_decision_steps,
+    )
     steps = env.model.num_steps
     trace = {name: np.zeros(steps) for name in TRACE_FIELDS} if record_trace else None
     policy.reset(1)

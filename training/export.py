@@ -134,6 +134,9 @@ class PolicyMetadata:
     """Name of the weight set: "A" or "B"."""
     provenance: Provenance
     """Training provenance."""
+    gear_decision_steps: int = 1
+    """Gear decision period in control steps: the policy may shift only on every k-th control
+    cycle (shifts masked in between), as it was trained; 1 = every cycle (the paper)."""
 
     def __post_init__(self) -> None:
         def bad(name: str, rule: str) -> ValueError:
@@ -157,6 +160,8 @@ class PolicyMetadata:
             )
         if self.reward_set not in ("A", "B"):
             raise bad("reward_set", 'must be "A" or "B"')
+        if not (isinstance(self.gear_decision_steps, int) and self.gear_decision_steps >= 1):
+            raise bad("gear_decision_steps", "must be an int >= 1")
 
 
 def _metadata_props(meta: PolicyMetadata, actor: Actor, quantization: str) -> dict[str, Any]:
@@ -167,6 +172,7 @@ def _metadata_props(meta: PolicyMetadata, actor: Actor, quantization: str) -> di
         "obs_std": [float(x) for x in actor.normaliser.std.tolist()],
         "torque_scale_nm": float(meta.torque_scale_nm),
         "control_period_s": float(meta.control_period_s),
+        "gear_decision_steps": int(meta.gear_decision_steps),
         "dbc_sha256": meta.dbc_sha256,
         "gear_ratios": [float(r) for r in meta.gear_ratios],
         "final_drive": float(meta.final_drive),
@@ -663,6 +669,7 @@ def _resolve(
         ),
         reward_set=str(pick("reward_set", "reward_set", "--reward-set")),
         provenance=prov,
+        gear_decision_steps=int(run.get("gear_decision_steps", 1)),
     )
 
 

@@ -76,9 +76,15 @@ class TrainLoopConfig:
     cycle, 0 = none (and no behaviour cloning data either: the run starts from scratch)."""
     eval_rmse_max: float = 0.40
     """Acceleration RMSE bound (m/s²) for a policy to count as best (issue 5 target)."""
+    gear_decision_steps: int = 1
+    """Gear decision period in control steps: shifts are masked except on every k-th step, in
+    training, in evaluation and (through the policy file's metadata) on the controller. At
+    10 Hz, shifting now or 0.1 s later is worth almost the same, so a per-step categorical
+    spreads a shift over many steps with p(shift) < 0.5 each and its argmax never shifts
+    (docs/training.md); one decision per second makes each decision count. 1 = the paper."""
 
     def __post_init__(self) -> None:
-        for name in ("num_envs", "env_steps_per_update"):
+        for name in ("num_envs", "env_steps_per_update", "gear_decision_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 1")
@@ -150,6 +156,11 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         help="override the preset's M-step KL bound on the gear head (epsilon_d)",
     )
+    p.add_argument(
+        "--gear-decision-steps",
+        type=int,
+        help="gear decision period in control steps (shifts masked in between; default 1)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -164,6 +175,7 @@ def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
             "critic_warmup_updates",
             "bc_steps",
             "baseline_seed_steps",
+            "gear_decision_steps",
         )
         if getattr(args, k) is not None
     }
@@ -198,21 +210,42 @@ class _Log:
             tqdm.write(msg)
 
 
-def _evaluate(actor: Any, cycle: Any, params: Any, torque_scale_nm: float) -> Any:
+def _evaluate(
+    actor: Any, cycle: Any, params: Any, torque_scale_nm: float, gear_decision_steps: int
+) -> Any:
     from plant_sim.rollout import run_policy
     from training.actor_policy import ActorPolicy
 
-    return run_policy(ActorPolicy(actor, torque_scale_nm), cycle, params, record_trace=False)
+    return run_policy(
+        ActorPolicy(actor, torque_scale_nm),
+        cycle,
+        params,
+        record_trace=False,
+        gear_decision_steps=gear_decision_steps,
+    )
 
 
-def _eval_reward(actor: Any, cycle: Any, params: Any, reward: str, torque_scale: float) -> float:
+def _eval_reward(
+    actor: Any,
+    cycle: Any,
+    params: Any,
+    reward: str,
+    torque_scale: float,
+    gear_decision_steps: int,
+) -> float:
     """Mean per-step reward of the deterministic actor on the evaluation cycle (no noise)."""
     import torch
 
     from plant_sim.env import VecPlantEnv
 
     env = VecPlantEnv(
-        1, cycle, params, reward=reward, terminate_on_collision=False, autoreset=False
+        1,
+        cycle,
+        params,
+        reward=reward,
+        terminate_on_collision=False,
+        autoreset=False,
+        gear_decision_steps=gear_decision_steps,
     )
     obs, info = env.reset(seed=0)
     total, steps = 0.0, 0
@@ -290,6 +323,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         randomize_lead=True,
         terminate_on_collision=True,
         seed=args.seed,
+        gear_decision_steps=loop.gear_decision_steps,
     )
     steps_per_cycle = env.model.num_steps
     torque_scale = float(env.wheel_torque_max_nm)
@@ -394,11 +428,13 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
 
     def evaluate_and_record(cycle_idx: int, train_stats: dict[str, float]) -> None:
         """Score the current actor, write the CSV row and the checkpoints for ``cycle_idx``."""
-        res = _evaluate(learner.actor, eval_cycle, params, torque_scale)
+        res = _evaluate(learner.actor, eval_cycle, params, torque_scale, loop.gear_decision_steps)
         m = res.metrics
         gain = 100.0 * (m.mpg / base_mpg - 1.0)
         s = score(gain, m.accel_rmse, m.collisions, loop.eval_rmse_max)
-        eval_r = _eval_reward(learner.actor, eval_cycle, params, args.reward, torque_scale)
+        eval_r = _eval_reward(
+            learner.actor, eval_cycle, params, args.reward, torque_scale, loop.gear_decision_steps
+        )
         is_best = s > float(run["best_score"]) or (cycle_idx == 0 and run["best_cycle"] < 0)
         run["training_cycles"] = cycle_idx
         run["env_steps"] = int(env_steps)
@@ -554,6 +590,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             final_drive=float(brun["final_drive"]),
             reward_weights=tuple(brun["reward_weights"]),
             reward_set=str(brun["reward_set"]),
+            gear_decision_steps=int(brun.get("loop", {}).get("gear_decision_steps", 1)),
             provenance=Provenance(
                 command=str(run["command"]),
                 seed=int(run["seed"]),
