@@ -106,6 +106,12 @@ class AlignConfig:
     action_match_tol: float = 2.5e-3
     """Largest |applied - logged| normalised torque for the behaviour frame to describe the
     applied action (TSC1 0.125 % and XBR quantisation are ~1e-3 in first gear)."""
+    gear_decision_steps: int = 1
+    """Gear decision period k of the policy to be trained: the stored gear masks allow shifts
+    only in periods whose number (time since the log's first trigger / T: the plant's step
+    count, which the env's and the in-process chain's decision clocks follow) is a multiple of
+    k. The logged actions are kept whatever they are (a logger
+    with another period shifted elsewhere: the learner's pi gives them 0, their traces cut)."""
 
     def __post_init__(self) -> None:
         if not (self.control_period_s > 0):
@@ -114,6 +120,9 @@ class AlignConfig:
             raise ValueError(f"AlignConfig.gap_factor={self.gap_factor!r} must be > 1")
         if not (self.action_match_tol > 0):
             raise ValueError(f"AlignConfig.action_match_tol={self.action_match_tol!r} must be > 0")
+        k = self.gear_decision_steps
+        if not (isinstance(k, int) and k >= 1):
+            raise ValueError(f"AlignConfig.gear_decision_steps={k!r} must be an int >= 1")
 
 
 @dataclass(frozen=True)
@@ -634,8 +643,13 @@ def _segments(path, tables, trig_t, timeouts, model, align, report) -> list[LogS
     from_state = gcmd < 0
     gcmd[from_state] = (np.sign(sel_i[k1] - sel_i[k]) + 1)[from_state]
     report.gear_from_state += int(from_state.sum())
-    gmask = mask[k].astype(np.float32)
-    forbidden = gmask[np.arange(k.size), gcmd] == 0
+    forbidden = mask[k][np.arange(k.size), gcmd] == 0
+    # the masks the learned policy sees: its own gear decision period on top of feasibility
+    policy_mask = mask.copy()
+    if align.gear_decision_steps > 1:
+        period = np.round((trig_t - trig_t[0]) / align.control_period_s).astype(np.int64)
+        policy_mask[period % align.gear_decision_steps != 0, 0::2] = False
+    gmask = policy_mask[k].astype(np.float32)
     torque_norm = torque_applied[k].copy()
     torque_match = have_bhv[k] & (
         np.abs(np.clip(b_action[k], -1, 1) - np.clip(torque_norm, -1, 1)) <= align.action_match_tol
@@ -694,7 +708,7 @@ def _segments(path, tables, trig_t, timeouts, model, align, report) -> list[LogS
             log_mu_c=log_mu_c[rws].astype(np.float32),
             log_mu_d=log_mu_d[rws].astype(np.float32),
             next_obs=obs[kr + 1],
-            next_gear_mask=mask[kr + 1].astype(np.float32),
+            next_gear_mask=policy_mask[kr + 1].astype(np.float32),
         )
         segs.append(
             LogSegment(

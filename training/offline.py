@@ -92,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="start from this learner checkpoint (no warm start)",
     )
     p.add_argument("--control-period", type=float, default=0.1, help="control period T (s)")
+    p.add_argument(
+        "--gear-decision-steps",
+        type=int,
+        default=1,
+        help="gear decision period of the trained policy in control periods (default 1)",
+    )
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
@@ -217,7 +223,12 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
     model = RewardModel(reward=RewardConfig.named(args.reward))
 
     data = transitions_from_logs(
-        args.logs, dbc, model, AlignConfig(control_period_s=args.control_period)
+        args.logs,
+        dbc,
+        model,
+        AlignConfig(
+            control_period_s=args.control_period, gear_decision_steps=args.gear_decision_steps
+        ),
     )
     rep = data.report
     if data.num_transitions == 0:
@@ -358,6 +369,7 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
         "reward_weights": [float(w) for w in model.reward.weights],
         "torque_scale_nm": model.torque_scale_nm,
         "control_period_s": float(args.control_period),
+        "gear_decision_steps": int(args.gear_decision_steps),
         "dbc": str(dbc),
         "dbc_sha256": sha256_of(dbc),
         "git_commit": _git_commit(),
@@ -406,6 +418,7 @@ def export_offline_policy(learner, path: Path, run: dict, model) -> None:
         final_drive=float(model.spec.drivetrain.final_drive_ratio),
         reward_weights=tuple(run["reward_weights"]),
         reward_set=str(run["reward_set"]),
+        gear_decision_steps=int(run.get("gear_decision_steps", 1)),
         provenance=Provenance(
             command=str(run["command"]),
             seed=int(run["seed"]),

@@ -24,6 +24,7 @@ from controller.policy import OnnxPolicy
 from training.collect import collect
 from training.from_logs import (
     DIRAC_LOG_DENSITY,
+    AlignConfig,
     RewardModel,
     period_reward,
     sha256_of,
@@ -144,6 +145,24 @@ def test_transitions_match_the_plant_trace(drive):
         assert err.mean() < 1e-3
         checked += int(ok.sum())
     assert checked > 330
+
+
+def test_gear_decision_period_masks_all_but_every_kth_period(drive):
+    """With --gear-decision-steps k the stored masks allow shifts only in periods k*i of the log;
+    the data (states, actions, rewards) stay those of k = 1."""
+    one = transitions_from_logs([drive["ours"]])
+    five = transitions_from_logs([drive["ours"]], align=AlignConfig(gear_decision_steps=5))
+    assert five.num_transitions == one.num_transitions
+    t_first = min(float(s.time_s[0]) for s in one.segments)
+    for a, b in zip(one.segments, five.segments, strict=True):
+        np.testing.assert_array_equal(a.transitions.obs, b.transitions.obs)
+        np.testing.assert_array_equal(a.transitions.gear_cmd, b.transitions.gear_cmd)
+        np.testing.assert_array_equal(a.transitions.reward, b.transitions.reward)
+        idx = np.round((b.time_s - t_first) / PERIOD_S).astype(int)
+        off = idx % 5 != 0
+        assert not b.transitions.gear_mask[off][:, [0, 2]].any()
+        np.testing.assert_array_equal(b.transitions.gear_mask[~off], a.transitions.gear_mask[~off])
+    assert one.concat("gear_mask")[:, [0, 2]].sum() > five.concat("gear_mask")[:, [0, 2]].sum() > 0
 
 
 def _flat(data, name):
