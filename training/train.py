@@ -157,6 +157,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="override the preset's M-step KL bound on the gear head (epsilon_d)",
     )
     p.add_argument(
+        "--epsilon-eta",
+        type=float,
+        help="override the preset's E-step KL bound (Table 1's dual constraint)",
+    )
+    p.add_argument(
+        "--epsilon-mean",
+        type=float,
+        help="override the preset's M-step KL bound on the torque mean (epsilon_mu)",
+    )
+    p.add_argument(
         "--gear-decision-steps",
         type=int,
         help="gear decision period in control steps (shifts masked in between; default 1)",
@@ -328,8 +338,12 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     steps_per_cycle = env.model.num_steps
     torque_scale = float(env.wheel_torque_max_nm)
     lcfg = preset.learner
-    if args.epsilon_gear is not None:
-        lcfg = dataclasses.replace(lcfg, epsilon_gear=args.epsilon_gear)
+    overrides = {
+        name: getattr(args, name)
+        for name in ("epsilon_gear", "epsilon_eta", "epsilon_mean")
+        if getattr(args, name) is not None
+    }
+    lcfg = dataclasses.replace(lcfg, **overrides)
     replay = SequenceReplay(
         loop.num_envs, preset.replay.capacity_transitions, lcfg.retrace_steps, seed=args.seed
     )
