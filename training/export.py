@@ -357,6 +357,8 @@ def _compare(
     ]
     res["gear_logits/max_abs_diff"] = float(d.max())
     res["gear_logits/mean_abs_diff"] = float(d.mean())
+    scale = np.maximum(np.abs(ref["gear_logits"].astype(np.float64))[allowed], 1.0)
+    res["gear_logits/max_rel_diff"] = float((d / scale).max())
     dp = np.abs(
         _softmax(ref["gear_logits"].astype(np.float64))
         - _softmax(got["gear_logits"].astype(np.float64))
@@ -452,8 +454,9 @@ def export_policy(
     """Write ``path`` (.onnx) and its manifest; optionally ``<stem>.int8.onnx`` and manifest.
 
     The float32 graph is checked against ``actor`` on ``parity_states`` random states with
-    onnxruntime; a max abs difference above :data:`PARITY_TOLERANCE` on any output (or a
-    masked logit that is not exactly -1e9) raises and leaves no file behind. The int8 file is
+    onnxruntime; a max abs difference above :data:`PARITY_TOLERANCE` on the torque mean, the
+    torque std or the gear probabilities, a relative one on the gear logits (or a masked logit
+    that is not exactly -1e9) raises and leaves no file behind. The int8 file is
     not held to that tolerance: its accuracy is measured and reported instead.
     """
     path = Path(path)
@@ -474,10 +477,18 @@ def export_policy(
     )
     ref = _torch_outputs(actor, obs, mask)
     parity = _compare(ref, _ort_outputs(model_bytes, obs, mask), mask)
-    worst = max(parity[f"{n}/max_abs_diff"] for n in ("torque_mean", "torque_std", "gear_logits"))
+    # The action distribution is held to the absolute tolerance (torque mean and std, gear
+    # probabilities); the logits, unbounded and shift-invariant under softmax, relative to
+    # max(1, |logit|): float32 round-off of a logit of 50 alone is ~4e-6.
+    worst = max(
+        parity["torque_mean/max_abs_diff"],
+        parity["torque_std/max_abs_diff"],
+        parity["gear_probs/max_abs_diff"],
+        parity["gear_logits/max_rel_diff"],
+    )
     if worst > PARITY_TOLERANCE or parity["masked_entries_exact"] != 1.0:
         raise RuntimeError(
-            f"ONNX/torch parity failed for {path}: max abs diff {worst:.3g} > "
+            f"ONNX/torch parity failed for {path}: max diff {worst:.3g} > "
             f"{PARITY_TOLERANCE} or masked logits not exact; nothing written. Details: {parity}"
         )
     data, sha, mpath = _write_policy(path, model)
@@ -669,7 +680,9 @@ def _resolve(
         ),
         reward_set=str(pick("reward_set", "reward_set", "--reward-set")),
         provenance=prov,
-        gear_decision_steps=int(run.get("gear_decision_steps", 1)),
+        gear_decision_steps=int(
+            run.get("gear_decision_steps", run.get("loop", {}).get("gear_decision_steps", 1))
+        ),
     )
 
 
