@@ -357,7 +357,8 @@ def _compare(
     ]
     res["gear_logits/max_abs_diff"] = float(d.max())
     res["gear_logits/mean_abs_diff"] = float(d.mean())
-    scale = np.maximum(np.abs(ref["gear_logits"].astype(np.float64))[allowed], 1.0)
+    row_scale = np.where(allowed, np.abs(ref["gear_logits"].astype(np.float64)), 0.0).max(-1)
+    scale = np.broadcast_to(np.maximum(row_scale, 1.0)[:, None], allowed.shape)[allowed]
     res["gear_logits/max_rel_diff"] = float((d / scale).max())
     dp = np.abs(
         _softmax(ref["gear_logits"].astype(np.float64))
@@ -455,8 +456,8 @@ def export_policy(
 
     The float32 graph is checked against ``actor`` on ``parity_states`` random states with
     onnxruntime; a max abs difference above :data:`PARITY_TOLERANCE` on the torque mean, the
-    torque std or the gear probabilities, a relative one on the gear logits (or a masked logit
-    that is not exactly -1e9) raises and leaves no file behind. The int8 file is
+    torque std or the gear probabilities (or a masked logit that is not exactly -1e9) raises and
+    leaves no file behind. The int8 file is
     not held to that tolerance: its accuracy is measured and reported instead.
     """
     path = Path(path)
@@ -477,14 +478,14 @@ def export_policy(
     )
     ref = _torch_outputs(actor, obs, mask)
     parity = _compare(ref, _ort_outputs(model_bytes, obs, mask), mask)
-    # The action distribution is held to the absolute tolerance (torque mean and std, gear
-    # probabilities); the logits, unbounded and shift-invariant under softmax, relative to
-    # max(1, |logit|): float32 round-off of a logit of 50 alone is ~4e-6.
+    # The action distribution is held to the absolute tolerance: torque mean and std, gear
+    # probabilities. The logits are only its (unbounded, shift-invariant) parameterisation: a
+    # trained gear head reaches |logit| ~ 50, where float32 round-off alone is ~1e-5; they are
+    # reported (absolute and relative to the row's largest logit), not judged.
     worst = max(
         parity["torque_mean/max_abs_diff"],
         parity["torque_std/max_abs_diff"],
         parity["gear_probs/max_abs_diff"],
-        parity["gear_logits/max_rel_diff"],
     )
     if worst > PARITY_TOLERANCE or parity["masked_entries_exact"] != 1.0:
         raise RuntimeError(

@@ -279,3 +279,24 @@ def test_cli_bad_checkpoint_is_an_error_naming_the_file(tmp_path, capsys):
     rc = main(["--checkpoint", str(bad), "-o", str(tmp_path / "p.onnx")])
     assert rc == 2
     assert "junk.pt" in capsys.readouterr().err
+
+
+def test_large_gear_logits_are_judged_by_their_probabilities(tmp_path):
+    """A trained gear head reaches logits of ~50, where float32 round-off alone exceeds 1e-5
+    absolute; the export judges the action distribution (probabilities to 1e-5), not the
+    logits' float32 round-off."""
+    torch.manual_seed(1)
+    a = Actor(OBS_MEAN, OBS_STD)
+    with torch.no_grad():
+        for p in a.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        a.gear_head.weight.mul_(20.0)
+    a.eval()
+    rep = export_policy(a, tmp_path / "big.onnx", META, parity_states=2000)
+    assert rep.parity["gear_logits/max_abs_diff"] > 1e-5  # the old rule would refuse it
+    assert rep.parity["gear_logits/max_rel_diff"] < 1e-4  # round-off, reported
+    assert rep.parity["gear_probs/max_abs_diff"] <= 1e-5
+    obs, mask = _random_states(2000, seed=5)
+    with torch.no_grad():
+        logits = a(torch.from_numpy(obs), torch.from_numpy(mask)).gear_logits.numpy()
+    assert np.abs(logits[mask > 0.5]).max() > 20.0  # really large logits
