@@ -31,10 +31,13 @@ from typing import Any
 
 __all__ = [
     "CPU_PRESET_RATIONALE",
+    "KL_BOUND_FLAGS",
     "PRESETS",
     "LearnerConfig",
     "ReplayConfig",
     "TrainPreset",
+    "add_kl_bound_flags",
+    "apply_kl_bound_flags",
     "get_preset",
 ]
 
@@ -367,3 +370,26 @@ def get_preset(name: str) -> TrainPreset:
         return PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}") from None
+
+
+#: ``LearnerConfig`` fields the trainers' command lines may override (flag = field name with
+#: dashes): the KL bounds of the E-step and of the M-step's heads.
+KL_BOUND_FLAGS: dict[str, str] = {
+    "epsilon_eta": "E-step KL bound (Table 1's dual constraint)",
+    "epsilon_mean": "M-step KL bound on the torque mean (epsilon_mu)",
+    "epsilon_gear": "M-step KL bound on the gear head (epsilon_d)",
+}
+
+
+def add_kl_bound_flags(parser: Any) -> None:
+    """``--epsilon-eta``, ``--epsilon-mean``, ``--epsilon-gear`` on an argparse parser."""
+    for name, what in KL_BOUND_FLAGS.items():
+        parser.add_argument(
+            "--" + name.replace("_", "-"), type=float, help=f"override the preset's {what}"
+        )
+
+
+def apply_kl_bound_flags(cfg: LearnerConfig, args: Any) -> LearnerConfig:
+    """``cfg`` with the KL bounds given on the command line (validated by LearnerConfig)."""
+    given = {k: getattr(args, k) for k in KL_BOUND_FLAGS if getattr(args, k, None) is not None}
+    return dataclasses.replace(cfg, **given)

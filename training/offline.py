@@ -48,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from training.config import add_kl_bound_flags, apply_kl_bound_flags
+
 __all__ = ["build_parser", "fit_behaviour_model", "iterate_main", "main", "train_from_logs"]
 
 
@@ -98,6 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="gear decision period of the trained policy in control periods (default 1)",
     )
+    add_kl_bound_flags(p)
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
@@ -213,7 +216,7 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
         if not log.is_file():
             raise FileNotFoundError(f"log {log} does not exist")
     preset = get_preset(args.preset)
-    lcfg = preset.learner
+    lcfg = apply_kl_bound_flags(preset.learner, args)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)

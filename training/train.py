@@ -50,6 +50,8 @@ from typing import Any
 
 import numpy as np
 
+from training.config import add_kl_bound_flags, apply_kl_bound_flags
+
 __all__ = ["LOOP_PRESETS", "TrainLoopConfig", "build_parser", "main", "score"]
 
 
@@ -151,21 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--critic-warmup-updates", type=int, help="critic-only updates at the start")
     p.add_argument("--bc-steps", type=int, help="behaviour-cloning steps of the warm start")
     p.add_argument("--baseline-seed-steps", type=int, help="baseline env steps into the replay")
-    p.add_argument(
-        "--epsilon-gear",
-        type=float,
-        help="override the preset's M-step KL bound on the gear head (epsilon_d)",
-    )
-    p.add_argument(
-        "--epsilon-eta",
-        type=float,
-        help="override the preset's E-step KL bound (Table 1's dual constraint)",
-    )
-    p.add_argument(
-        "--epsilon-mean",
-        type=float,
-        help="override the preset's M-step KL bound on the torque mean (epsilon_mu)",
-    )
+    add_kl_bound_flags(p)
     p.add_argument(
         "--gear-decision-steps",
         type=int,
@@ -338,12 +326,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     steps_per_cycle = env.model.num_steps
     torque_scale = float(env.wheel_torque_max_nm)
     lcfg = preset.learner
-    overrides = {
-        name: getattr(args, name)
-        for name in ("epsilon_gear", "epsilon_eta", "epsilon_mean")
-        if getattr(args, name) is not None
-    }
-    lcfg = dataclasses.replace(lcfg, **overrides)
+    lcfg = apply_kl_bound_flags(lcfg, args)
     replay = SequenceReplay(
         loop.num_envs, preset.replay.capacity_transitions, lcfg.retrace_steps, seed=args.seed
     )
