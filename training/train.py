@@ -306,6 +306,8 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path = out / "last.pt", out / "best.pt"
     csv_path, png_path = out / "curves.csv", out / "curves.png"
+    if not args.resume:  # a fresh run starts a fresh log (a resumed one appends)
+        (out / "train.log").unlink(missing_ok=True)
     log = _Log(out / "train.log", echo=not args.no_progress)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
