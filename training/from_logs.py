@@ -644,11 +644,9 @@ def _segments(path, tables, trig_t, timeouts, model, align, report) -> list[LogS
     gcmd[from_state] = (np.sign(sel_i[k1] - sel_i[k]) + 1)[from_state]
     report.gear_from_state += int(from_state.sum())
     forbidden = mask[k][np.arange(k.size), gcmd] == 0
-    # the masks the learned policy sees: its own gear decision period on top of feasibility
-    policy_mask = mask.copy()
-    if align.gear_decision_steps > 1:
-        period = np.round((trig_t - trig_t[0]) / align.control_period_s).astype(np.int64)
-        policy_mask[period % align.gear_decision_steps != 0, 0::2] = False
+    policy_mask = _decision_period_mask(
+        mask, trig_t, k, gcmd, forbidden, align.gear_decision_steps, align.control_period_s, report
+    )
     gmask = policy_mask[k].astype(np.float32)
     torque_norm = torque_applied[k].copy()
     torque_match = have_bhv[k] & (
@@ -727,6 +725,42 @@ def _segments(path, tables, trig_t, timeouts, model, align, report) -> list[LogS
         for i, c in zip(*np.unique(s.mu_source, return_counts=True)):
             report.mu[MU_SOURCES[int(i)]] += int(c)
     return segs
+
+
+def _decision_period_mask(
+    mask: np.ndarray,
+    trig_t: np.ndarray,
+    k: np.ndarray,
+    gcmd: np.ndarray,
+    forbidden: np.ndarray,
+    period_steps: int,
+    period_s: float,
+    report: QualityReport,
+) -> np.ndarray:
+    """The masks the learned policy sees: its gear decision period on top of feasibility.
+
+    Decision periods are every ``period_steps``-th period number (time since the log's first
+    trigger / T), at the phase where most logged shifts fall: a logger with the same period
+    shifted only there, whatever start-up bursts shifted its cycle count by. A logged shift off
+    that grid (a logger with another period) stays allowed at its own row, so the behaviour
+    action is possible under the stored mask; those rows are counted in the report's notes.
+    """
+    if period_steps <= 1:
+        return mask
+    period = np.round((trig_t - trig_t[0]) / period_s).astype(np.int64)
+    shifted = (gcmd != 1) & ~forbidden
+    counts = np.bincount(period[k[shifted]] % period_steps, minlength=period_steps)
+    phase = int(np.argmax(counts)) if shifted.any() else 0
+    out = mask.copy()
+    out[(period - phase) % period_steps != 0, 0::2] = False
+    off_grid = shifted & ((period[k] - phase) % period_steps != 0)
+    out[k[off_grid], gcmd[off_grid]] = True
+    if off_grid.any():
+        report.notes.append(
+            f"{int(off_grid.sum())} logged shift(s) off the {period_steps}-period gear decision "
+            f"grid (phase {phase}): kept, allowed at their own rows"
+        )
+    return out
 
 
 def transitions_from_logs(

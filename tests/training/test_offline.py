@@ -148,21 +148,35 @@ def test_transitions_match_the_plant_trace(drive):
 
 
 def test_gear_decision_period_masks_all_but_every_kth_period(drive):
-    """With --gear-decision-steps k the stored masks allow shifts only in periods k*i of the log;
-    the data (states, actions, rewards) stay those of k = 1."""
+    """With --gear-decision-steps k the stored masks allow shifts only every k-th period (at one
+    phase), except a logged shift off that grid at its own row; the data stay those of k = 1."""
     one = transitions_from_logs([drive["ours"]])
     five = transitions_from_logs([drive["ours"]], align=AlignConfig(gear_decision_steps=5))
     assert five.num_transitions == one.num_transitions
     t_first = min(float(s.time_s[0]) for s in one.segments)
+    idx, m1, m5, cmd = [], [], [], []
     for a, b in zip(one.segments, five.segments, strict=True):
         np.testing.assert_array_equal(a.transitions.obs, b.transitions.obs)
         np.testing.assert_array_equal(a.transitions.gear_cmd, b.transitions.gear_cmd)
         np.testing.assert_array_equal(a.transitions.reward, b.transitions.reward)
-        idx = np.round((b.time_s - t_first) / PERIOD_S).astype(int)
-        off = idx % 5 != 0
-        assert not b.transitions.gear_mask[off][:, [0, 2]].any()
-        np.testing.assert_array_equal(b.transitions.gear_mask[~off], a.transitions.gear_mask[~off])
-    assert one.concat("gear_mask")[:, [0, 2]].sum() > five.concat("gear_mask")[:, [0, 2]].sum() > 0
+        idx.append(np.round((b.time_s - t_first) / PERIOD_S).astype(int))
+        m1.append(a.transitions.gear_mask)
+        m5.append(b.transitions.gear_mask)
+        cmd.append(b.transitions.gear_cmd)
+    idx, m1, m5, cmd = (np.concatenate(x) for x in (idx, m1, m5, cmd))
+    rows = np.arange(len(cmd))
+    assert np.all(m5 <= m1) and np.all(m5[rows, cmd] == 1)  # the logged action stays possible
+    logged_only = m5.copy()
+    logged_only[rows, cmd] = 0
+    logged_only[:, 1] = 0
+    phases = [
+        p
+        for p in range(5)
+        if not logged_only[idx % 5 != p].any()
+        and np.array_equal(m5[idx % 5 == p], m1[idx % 5 == p])
+    ]
+    assert len(phases) == 1, phases
+    assert m1[:, [0, 2]].sum() > m5[:, [0, 2]].sum() > 0
 
 
 def _flat(data, name):
