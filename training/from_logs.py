@@ -654,6 +654,12 @@ def _segments(path, tables, trig_t, timeouts, model, align, report) -> list[LogS
     )
     gear_match = have_bhv[k] & (np.nan_to_num(b_gear[k], nan=-1) == gcmd)
     match = torque_match & gear_match
+    # behaviour frames present but describing another action than the applied one: the
+    # supervisor clamped, rate-limited or interlocked the sample (counted over the rows kept)
+    changed = have_bhv[k] & ~match & ~forbidden
+    report.supervisor_changed += int(changed.sum())
+    report.supervisor_changed_torque += int((changed & ~torque_match).sum())
+    report.supervisor_changed_gear += int((changed & ~gear_match).sum())
     p_taken = probs[k, np.clip(gcmd, 0, 2)]
     log_mu_d = np.where(match, np.log(np.maximum(p_taken, 1e-30)), 0.0)
     log_mu_c = np.where(match, b_logp[k] - log_mu_d, DIRAC_LOG_DENSITY)

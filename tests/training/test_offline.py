@@ -101,6 +101,9 @@ def test_transitions_match_the_plant_trace(drive):
     rep = data.report
     assert rep.bad_records == 0 and rep.unknown_frames == 0 and not rep.gaps
     assert rep.kept > 330 and rep.mu["logged"] > 20
+    # every row without a logged mu here is one where the supervisor changed the sample
+    assert rep.supervisor_changed == rep.mu.get("dirac", 0) > 0
+    assert rep.supervisor_changed_torque + rep.supervisor_changed_gear >= rep.supervisor_changed
     tr = dict(np.load(drive["trace"]))
     from controller.logdecode import decode_file
 
