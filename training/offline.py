@@ -82,6 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--bc-steps", type=int, default=2000, help="behaviour-cloning steps (0: none)")
     p.add_argument(
+        "--bc-shift-weight",
+        type=float,
+        default=30.0,
+        help="weight of the shift classes in the clone's gear loss (default 30, sized for the "
+        "baseline's 1.5 %% shift rate; logs of an exploring policy shift more often)",
+    )
+    p.add_argument(
         "--missing-mu",
         choices=("dirac", "bc"),
         default="dirac",
@@ -320,7 +327,12 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
                 transitions=0,
             )
             bc = behaviour_clone(
-                learner.actor, bdata, args.bc_steps, std_target=std_target, seed=args.seed
+                learner.actor,
+                bdata,
+                args.bc_steps,
+                std_target=std_target,
+                shift_weight=args.bc_shift_weight,
+                seed=args.seed,
             )
             learner.target_actor.load_state_dict(learner.actor.state_dict())
         print("warm start: " + ", ".join(f"{k} {v:.4g}" for k, v in bc.items()), flush=True)
