@@ -96,9 +96,22 @@ def baseline_wheel_torque_nm(
     """Direct conversion of A_des into wheel torque (see the module docstring)."""
     a = np.asarray(accel_des_mps2, dtype=np.float64)
     v = np.asarray(speed_mps, dtype=np.float64)
-    rolling = (v > STANDSTILL_SPEED_MPS) | (a > 0.0)
-    m_eff = spec.effective_mass_kg(gear, clutch_engaged)
-    return spec.wheel_radius_m * (m_eff * a + spec.road_load_force_n(v, grade_rad, rolling))
+    force = spec.road_load_force_n(v, grade_rad, rolling_resistance_acts(v, a))
+    return inverse_dynamics_wheel_torque_nm(
+        a, spec.effective_mass_kg(gear, clutch_engaged), force, spec.wheel_radius_m
+    )
+
+
+def rolling_resistance_acts(speed_mps, accel_mps2):
+    """1.0 where rolling resistance acts (moving, or asked to move), else 0.0: it is static
+    friction at rest. Elementwise and numba-compatible (the plant's kernel compiles it)."""
+    return 1.0 * ((speed_mps > STANDSTILL_SPEED_MPS) | (accel_mps2 > 0.0))
+
+
+def inverse_dynamics_wheel_torque_nm(accel_mps2, effective_mass_kg, road_load_n, wheel_radius_m):
+    """Wheel torque that gives ``accel_mps2`` against ``road_load_n`` (eq. 8 solved for T_t).
+    Elementwise and numba-compatible: the plant's kernel compiles it for the driver's demand."""
+    return wheel_radius_m * (effective_mass_kg * accel_mps2 + road_load_n)
 
 
 @dataclass(frozen=True, eq=False)

@@ -50,7 +50,7 @@ from controller.actuation import (
     split_wheel_torque,
     xbr_accel_to_brake_torque,
 )
-from controller.baseline import STANDSTILL_SPEED_MPS
+from controller.baseline import inverse_dynamics_wheel_torque_nm, rolling_resistance_acts
 from controller.drivetrain import RAD_S_TO_RPM, shift_feasibility
 from controller.engine_map import CUTOFF_TOLERANCE_NM
 from controller.pedals import accel_to_pedals, pedals_to_accel
@@ -176,6 +176,8 @@ _shift_feasibility = _inline(shift_feasibility)
 _accel_to_pedals = _inline(accel_to_pedals)
 _pedals_to_accel = _inline(pedals_to_accel)
 _road_load = _inline(road_load_force_n)
+_inverse_dynamics = _inline(inverse_dynamics_wheel_torque_nm)
+_rolling_acts = _inline(rolling_resistance_acts)
 _idm = _inline(idm_accel)
 _reward_terms = _inline(reward_terms)
 _weighted_reward = _inline(weighted_reward)
@@ -571,24 +573,24 @@ def split_wheel_torque_at(st, wheel_torque_nm, ratios, motoring, p):
 
 @_inline
 def driver_wheel_torque_at(st, meff, p):
-    """The driver's (baseline's) wheel torque for the current A_des: the inverse dynamics of
-    ``controller.baseline.baseline_wheel_torque_nm`` with the kernel's vehicle, in the selected
-    gear as the observation reports it. What "no brake override" applies on the CAN node."""
+    """The driver's (baseline's) wheel torque for the current A_des: the baseline's inverse
+    dynamics (``controller.baseline.baseline_wheel_torque_nm``) with the kernel's vehicle, in the
+    selected gear as the observation reports it. What "no brake override" applies on the CAN
+    node."""
     engaged = 1 if st.clutch_state == CLUTCH_CLOSED else 0
-    a = st.accel_des_mps2
-    v = st.speed_mps
-    rolling = 1.0 if (v > STANDSTILL_SPEED_MPS or a > 0.0) else 0.0
     force = _road_load(
-        v,
+        st.speed_mps,
         st.grade_rad,
-        rolling,
+        _rolling_acts(st.speed_mps, st.accel_des_mps2),
         p.mass_kg,
         p.gravity_mps2,
         p.rolling_coefficient,
         p.air_density_kgpm3,
         p.drag_area_m2,
     )
-    return p.wheel_radius_m * (meff[st.target_gear - 1, engaged] * a + force)
+    return _inverse_dynamics(
+        st.accel_des_mps2, meff[st.target_gear - 1, engaged], force, p.wheel_radius_m
+    )
 
 
 @_inline

@@ -393,6 +393,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         run = {
             "torque_scale_nm": torque_scale,
             "control_period_s": float(params.control_period_s),
+            "gear_decision_steps": loop.gear_decision_steps,
             "dbc_sha256": _dbc_sha256(),
             "gear_ratios": [float(r) for r in params.vehicle.drivetrain.gear_ratios],
             "final_drive": float(params.vehicle.drivetrain.final_drive_ratio),
@@ -589,7 +590,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             final_drive=float(brun["final_drive"]),
             reward_weights=tuple(brun["reward_weights"]),
             reward_set=str(brun["reward_set"]),
-            gear_decision_steps=int(brun.get("loop", {}).get("gear_decision_steps", 1)),
+            gear_decision_steps=int(brun["gear_decision_steps"]),
             provenance=Provenance(
                 command=str(run["command"]),
                 seed=int(run["seed"]),
