@@ -198,7 +198,7 @@ class ControlPipeline:
             np.array([last["v"]]), np.array([gear]), np.array([shifting])
         ).reshape(1, 3)
         if self.cycles % self.gear_decision_steps:
-            mask[:, [0, 2]] = False  # not one of the policy's gear decision cycles: hold only
+            mask[:, 0::2] = False  # not one of the policy's gear decision cycles: hold only
         signals = VehicleSignals(
             grade_rad=np.array([last["grade"]]),
             engine_speed_rpm=np.array([last["rpm"]]),
