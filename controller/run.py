@@ -290,6 +290,9 @@ class Controller:
         self.period_s = period_s
         self.cycles = 0
         self.latencies_us: list[float] = []
+        self.cpu_us: list[float] = []
+        """CPU time this thread spent on each cycle: the wall latency minus this is time the
+        OS gave to other processes (on a shared HIL host, not the controller's own cost)."""
         self.modes: dict[str, int] = {}
         self.transitions: list[str] = []
         self.command = sv.handback_command(sv.Mode.PASSIVE)
@@ -323,7 +326,7 @@ class Controller:
         frames.append(self.enc.status(cmd, self.pipeline.model_verified))
         return frames
 
-    def run_cycle(self, t_trigger: float) -> None:
+    def run_cycle(self, t_trigger: float, cpu_trigger: float) -> None:
         self.cycles += 1
         res = self.pipeline.cycle(self.inputs.readings(self.now_s))
         self.command = res.command
@@ -332,6 +335,7 @@ class Controller:
             self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")
         self._send(self._commands(res.command, res.action))
         self.latencies_us.append((time.perf_counter() - t_trigger) * 1e6)
+        self.cpu_us.append((time.thread_time() - cpu_trigger) * 1e6)
 
     def watchdog(self, wall_since_trigger_s: float) -> None:
         """No trigger for too long: age everything by the wall time and let the supervisor act."""
@@ -348,6 +352,7 @@ class Controller:
 
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_us) if self.latencies_us else np.zeros(1)
+        cpu = np.asarray(self.cpu_us) if self.cpu_us else np.zeros(1)
         counts, _ = np.histogram(lat, bins=(0, *LATENCY_BINS_US, math.inf))
         st = self.pipeline.state.stats
         return {
@@ -363,6 +368,11 @@ class Controller:
                     f"<{b}" if b != math.inf else f">={LATENCY_BINS_US[-1]}": int(c)
                     for b, c in zip((*LATENCY_BINS_US, math.inf), counts)
                 },
+            },
+            "cpu_us": {
+                "p50": float(np.percentile(cpu, 50)),
+                "p99": float(np.percentile(cpu, 99)),
+                "max": float(cpu.max()),
             },
             "supervisor": {k: getattr(st, k) for k in st.__dataclass_fields__},
             "frames": {
@@ -389,6 +399,7 @@ class Controller:
             timeout = max(0.0, min(next_repeat - now_wall, tick))
             msg = self.port.recv(timeout)
             t_rx = time.perf_counter()
+            cpu_rx = time.thread_time()
             now_wall = time.monotonic()
             if msg is not None:
                 self.last_frame_wall = now_wall
@@ -397,7 +408,7 @@ class Controller:
                 name = self.inputs.ingest(msg, self.now_s + self.period_s)
                 if name == TRIGGER:
                     self.last_trigger_wall = now_wall
-                    self.run_cycle(t_rx)
+                    self.run_cycle(t_rx, cpu_rx)
                     if self.command.exit_requested:
                         return 3
                     if max_cycles is not None and self.cycles >= max_cycles:
@@ -528,7 +539,8 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"controller: {ctl.cycles} cycles, modes {summary['modes']}, "
         f"latency p50 {lat['p50']:.0f} us "
-        f"p99 {lat['p99']:.0f} us, frames rx {ctl.inputs.frames} tx {ctl.sent}, exit {rc}",
+        f"p99 {lat['p99']:.0f} us (own CPU p99 {summary['cpu_us']['p99']:.0f} us), "
+        f"frames rx {ctl.inputs.frames} tx {ctl.sent}, exit {rc}",
         flush=True,
     )
     return rc

@@ -70,3 +70,31 @@ def metrics(plant_json: dict) -> dict:
 def write_tiny_cycle(path: Path, cruise_mps: float = 10.0) -> Path:
     """20 s for real-time tests: 2 s idle, 8 s accelerate, 5 s cruise, 4 s brake, 1 s idle."""
     return write_trapezoid_cycle(path, 2, 8, 5, 4, 1, cruise_mps)
+
+
+def wait_for_controlled_periods(url: str, n: int, proc: subprocess.Popen, timeout: float = 90):
+    """Count plant periods (CCVS1 triggers) after the controller's first torque-control TSC1.
+
+    Fault-injection tests wait on this instead of a sleep: process start-up (imports, JIT,
+    the plant's wait for the controller) takes a different time on every machine.
+    """
+    import time
+
+    import can
+
+    from controller.codec import Codec
+
+    codec = Codec.load()
+    tsc1_id, trigger_id = codec["TSC1"].frame_id, codec["CCVS1"].frame_id
+    in_control, periods = False, 0
+    deadline = time.monotonic() + timeout
+    with can.Bus(interface="remote", channel=url) as spy:
+        while periods < n and time.monotonic() < deadline and proc.poll() is None:
+            m = spy.recv(0.5)
+            if m is None:
+                continue
+            if m.arbitration_id == tsc1_id and (m.data[0] & 0x3) == 2:
+                in_control = True
+            elif m.arbitration_id == trigger_id and in_control:
+                periods += 1
+    return periods

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -11,7 +12,14 @@ from pathlib import Path
 
 import can
 import pytest
-from closed_loop_helpers import cli, metrics, run_plant, start_controller, write_short_cycle
+from closed_loop_helpers import (
+    cli,
+    metrics,
+    run_plant,
+    start_controller,
+    wait_for_controlled_periods,
+    write_short_cycle,
+)
 
 from controller.codec import Codec
 from plant_sim.evaluate import evaluate
@@ -32,9 +40,8 @@ def _in_process_baseline(cycle: str) -> dict:
 @pytest.mark.slow
 def test_hudds_baseline_over_the_bus_matches_in_process_within_1pct(hub_url, tmp_path):
     ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
-    bus = metrics(
-        run_plant(hub_url, "hudds", tmp_path / "plant.json", "--wait-for-controller", "30")
-    )
+    plant = run_plant(hub_url, "hudds", tmp_path / "plant.json", "--wait-for-controller", "30")
+    bus = metrics(plant)
     out, err = ctl.communicate(timeout=60)
     assert ctl.returncode == 0, out + err
     ref = _in_process_baseline("hudds")
@@ -43,7 +50,8 @@ def test_hudds_baseline_over_the_bus_matches_in_process_within_1pct(hub_url, tmp
     assert abs(bus["shifts"] - ref["shifts"]) <= max(1, round(0.01 * ref["shifts"]))
     assert bus["collisions"] == 0
     summary = json.loads((tmp_path / "ctl.json").read_text())
-    assert summary["modes"]["ACTIVE"] > 0.99 * summary["cycles"]
+    why = (summary["modes"], summary["transitions"][:20], plant["bus"]["controller_timeouts"])
+    assert summary["modes"]["ACTIVE"] > 0.99 * summary["cycles"], why
     assert sum(summary["latency_us"]["histogram"].values()) == summary["cycles"]
 
 
@@ -93,7 +101,10 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(12)  # ~10 s of driving in real time with the controller in charge
+    # kill once the controller has been in torque control for 80 plant periods, counted on the
+    # bus rather than slept for: start-up time differs from machine to machine
+    periods = wait_for_controlled_periods(hub_url, 80, plant)
+    assert periods == 80, f"the controller drove for {periods} periods only"
     ctl.send_signal(signal.SIGKILL)
     ctl.wait(10)
     out, err = plant.communicate(timeout=120)
@@ -102,7 +113,7 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
     m = metrics(p)
     assert m["collisions"] == 0
     bus = p["bus"]
-    assert bus["override_periods"] > 50  # the controller drove for a while
+    assert bus["override_periods"] >= 70  # the controller drove for a while (80 periods seen)
     assert bus["fallback_periods"] > 200  # then the plant's own baseline took over
 
 
@@ -174,9 +185,15 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     log = tmp_path / "bus.log"
     logger = subprocess.Popen(
-        [sys.executable, "-m", "can.logger", "-i", "remote", "-c", hub_url, "-f", str(log)]
+        [sys.executable, "-m", "can.logger", "-i", "remote", "-c", hub_url, "-f", str(log)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
     )
-    time.sleep(3.0)  # python-can's logger must be subscribed before the drive starts
+    # python-can's logger must be subscribed before the drive starts: it prints this line
+    # once its bus is open
+    lines = [logger.stdout.readline() for _ in range(2)]
+    assert lines[1].startswith("Can Logger (Started on"), lines
     ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
     run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
     ctl.communicate(timeout=60)
@@ -230,8 +247,9 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
 
 
 FLOOD = """
-import random, sys, time
+import os, random, sys, time
 import can
+os.nice(10)  # the flood comes from another node: on this rig it only shares our two cores
 bus = can.Bus(interface="remote", channel=sys.argv[1])
 rng = random.Random(3)
 t_end = time.monotonic() + float(sys.argv[2])
@@ -266,7 +284,14 @@ def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_p
     summary = json.loads((tmp_path / "ctl.json").read_text())
     bus = plant["bus"]
     assert summary["watchdog_handbacks"] <= 1  # the one when the plant stops at the end
-    assert summary["latency_us"]["p99"] < 20_000
+    # the filters keep the flood out of the controller: it receives only what the plant sent
+    # (the hub applies the acceptance filters before the frames cross the websocket)
+    assert 0 < summary["frames"]["received"] <= bus["frames_sent"]
+    assert summary["codec"]["unknown_ids"] == {}
+    # the deadline is the 100 ms control period; the controller's own work stays far below it
+    assert summary["latency_us"]["p99"] < 100_000
+    assert summary["cpu_us"]["p99"] < 20_000
+    assert summary["cycles"] >= bus["sent"]["CCVS1"] - 2  # every trigger got its cycle
     # after the eco switch (1.5 s) and the 1 s healthy entry period the controller kept control
     assert bus["override_periods"] >= bus["periods"] - 40
     assert metrics(plant)["collisions"] == 0
@@ -302,9 +327,10 @@ def test_bus_loss_hands_back_and_exits_non_zero_with_flushed_summary(tmp_path):
             stderr=subprocess.PIPE,
             text=True,
         )
-        time.sleep(6)
+        periods = wait_for_controlled_periods(url, 20, plant)
     finally:
         stop_process(hub)  # the bus goes away mid-drive
+    assert periods == 20, f"the controller drove for {periods} periods only"
     out, err = ctl.communicate(timeout=60)
     plant.communicate(timeout=60)
     assert ctl.returncode == 3, out + err
