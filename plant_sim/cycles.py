@@ -3,7 +3,8 @@
 Shipped cycles live in ``plant_sim/cycle_data`` (see its SOURCES.md) and are named by their file
 stem; ``ftp_hudds`` is FTP-75 followed by HUDDS, the paper's training cycle. Any other cycle is a
 CSV file with the header ``time_s,speed_mps``; a malformed file raises :class:`CycleError`
-naming the file and the line.
+naming the file and the line. ``a+b+c`` runs cycles (names or CSVs) back to back: a training
+mix that keeps the held-out cycles out of training.
 """
 
 from __future__ import annotations
@@ -141,6 +142,11 @@ def load_cycle(name_or_path: str | Path) -> Cycle:
     text = str(name_or_path)
     if text in shipped_cycle_names():
         return _load_shipped(text)
+    if "+" in text and not Path(text).exists():
+        names = text.split("+")
+        if any(not n for n in names):
+            raise CycleError(f"cycle mix {text!r}: empty part (write a+b, not a++b or a+)")
+        return concatenate(text, [load_cycle(n) for n in names])
     path = Path(text)
     if path.suffix.lower() == ".csv" or path.exists():
         if not path.is_file():

@@ -37,6 +37,20 @@ def test_ftp_hudds_is_ftp75_then_hudds():
     assert combo.time_s[ftp.time_s.size] == 1875.0
 
 
+def test_a_plus_b_mix_runs_cycles_back_to_back(tmp_path):
+    path = tmp_path / "mine.csv"
+    path.write_text("time_s,speed_mps\n0,0\n10,5.5\n20,0\n")
+    mix = load_cycle(f"nycc+{path}")
+    nycc = load_cycle("nycc")
+    assert mix.name == f"nycc+{path}"
+    assert mix.duration_s == nycc.duration_s + 1 + 20.0
+    assert mix.distance_m == pytest.approx(nycc.distance_m + 55.0)
+    with pytest.raises(CycleError, match="empty part"):
+        load_cycle("nycc+")
+    with pytest.raises(CycleError, match="unknown cycle 'nope'"):
+        load_cycle("nycc+nope")
+
+
 def test_user_csv(tmp_path):
     path = tmp_path / "mine.csv"
     path.write_text("time_s,speed_mps\n0,0\n10,5.5\n20,0\n")
