@@ -76,3 +76,17 @@ def test_unknown_command_is_an_error():
         [sys.executable, "-m", "controller.cli", "fly"], capture_output=True, text=True
     )
     assert r.returncode == 2 and "unknown command 'fly'" in r.stderr
+
+
+def test_every_repository_path_the_docs_name_exists():
+    """A path in backticks (`dir/file.ext`) in the README or docs/ must exist in the checkout."""
+    pattern = re.compile(r"`((?:[\w.-]+/)+[\w.-]+\.(?:md|py|csv|onnx|dbc|json|txt|png))`")
+    missing = []
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for m in pattern.finditer(doc.read_text()):
+            rel = m.group(1)
+            if rel.startswith(("runs/", "DIR/")):
+                continue  # made by a command the doc tells you to run
+            if not (ROOT / rel).exists():
+                missing.append(f"{doc.relative_to(ROOT)}: {rel}")
+    assert not missing, missing
