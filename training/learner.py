@@ -146,7 +146,13 @@ class Learner:
     # ------------------------------------------------------------------ acting
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, gear_mask: np.ndarray, deterministic: bool) -> ActResult:
+    def act(
+        self,
+        obs: np.ndarray,
+        gear_mask: np.ndarray,
+        deterministic: bool,
+        gear_explore: float = 0.0,
+    ) -> ActResult:
         """Actions from the online actor for ``obs [N, 4]`` (physical) and ``gear_mask [N, 3]``.
 
         Stochastic: torque ~ N(mean, std) (unclipped), gear ~ Cat(masked softmax); the returned
@@ -154,6 +160,11 @@ class Learner:
         torque = mean, gear = most probable allowed command; the log-probabilities are then
         those of that action under the stochastic policy, and such data must not be used as
         behaviour data for Retrace (a deterministic behaviour has no density).
+
+        ``gear_explore`` = epsilon > 0 samples the gear from the mixture (1 - epsilon) policy +
+        epsilon uniform over the allowed commands, and log mu_d is the mixture's, so Retrace
+        corrects for it exactly. It makes the behaviour visit states the policy would avoid (a
+        truck held in gear too long), whose cost the critic cannot otherwise learn.
         """
         obs = np.asarray(obs, dtype=np.float32)
         gear_mask = np.asarray(gear_mask, dtype=np.float32)
@@ -173,8 +184,14 @@ class Learner:
             raise ValueError(
                 f"act: gear_mask row {r} allows no gear command: {gear_mask[r].tolist()}"
             )
+        if not 0.0 <= gear_explore < 1.0:
+            raise ValueError(f"act: gear_explore={gear_explore!r} must be in [0, 1)")
         out = self.actor(_to_tensor(obs), _to_tensor(gear_mask))
         log_p_gear = torch.log_softmax(out.gear_logits, dim=-1)
+        if gear_explore > 0.0 and not deterministic:
+            log_p_gear = losses.epsilon_uniform_log_probs(
+                log_p_gear, _to_tensor(gear_mask), gear_explore
+            )
         if deterministic:
             torque = out.mean
             gear = torch.argmax(out.gear_logits, dim=-1)

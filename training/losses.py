@@ -336,3 +336,18 @@ def retrace_targets(
 def critic_loss(q: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """0.5 (Q_online - sg G)^2 averaged over valid transitions. Shapes ``[B, K]``."""
     return masked_mean(0.5 * (q - target.detach()).pow(2), valid)
+
+
+def epsilon_uniform_log_probs(
+    log_p: torch.Tensor, mask: torch.Tensor, epsilon: float
+) -> torch.Tensor:
+    """log of (1 - epsilon) p + epsilon uniform(allowed), row by row; masked entries are kept.
+
+    The behaviour distribution of epsilon-greedy-style gear exploration: every allowed command
+    keeps at least epsilon / n_allowed probability, so Retrace's ratios pi / mu stay bounded by
+    n_allowed / epsilon on the gear head.
+    """
+    allowed = mask > 0.5
+    n = allowed.sum(dim=-1, keepdim=True).clamp(min=1)
+    mixed = (1.0 - epsilon) * log_p.exp() + epsilon * allowed / n
+    return torch.where(allowed, torch.log(mixed), log_p)

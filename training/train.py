@@ -78,6 +78,10 @@ class TrainLoopConfig:
     cycle, 0 = none (and no behaviour cloning data either: the run starts from scratch)."""
     eval_rmse_max: float = 0.40
     """Acceleration RMSE bound (m/s²) for a policy to count as best (issue 5 target)."""
+    gear_explore: float = 0.0
+    """Gear exploration epsilon of the behaviour policy: the acting gear command is drawn from
+    (1 - epsilon) pi + epsilon uniform(allowed) (log mu is the mixture's, so Retrace corrects
+    for it). 0 = the paper (sample pi). Evaluation and the exported file never explore."""
     gear_decision_steps: int = 1
     """Gear decision period in control steps: shifts are masked except on every k-th step, in
     training, in evaluation and (through the policy file's metadata) on the controller. At
@@ -94,6 +98,10 @@ class TrainLoopConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 0")
+        if not 0.0 <= self.gear_explore < 1.0:
+            raise ValueError(
+                f"TrainLoopConfig.gear_explore={self.gear_explore!r} must be in [0, 1)"
+            )
         if not (isinstance(self.baseline_seed_steps, int) and self.baseline_seed_steps >= -1):
             raise ValueError(
                 f"TrainLoopConfig.baseline_seed_steps={self.baseline_seed_steps!r} must be >= -1"
@@ -159,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="gear decision period in control steps (shifts masked in between; default 1)",
     )
+    p.add_argument(
+        "--gear-explore",
+        type=float,
+        metavar="EPSILON",
+        help="behaviour samples the gear from (1-EPSILON) pi + EPSILON uniform (default 0)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -174,6 +188,7 @@ def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
             "bc_steps",
             "baseline_seed_steps",
             "gear_decision_steps",
+            "gear_explore",
         )
         if getattr(args, k) is not None
     }
@@ -339,6 +354,8 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             raise FileNotFoundError(f"--resume: {last_path} does not exist")
         payload = load_checkpoint(last_path)
         run = dict(payload["run"])
+        # runs recorded before a loop setting existed ran with its default
+        run["loop"] = {**dataclasses.asdict(TrainLoopConfig()), **run.get("loop", {})}
         for key, want in (
             ("preset", args.preset),
             ("reward_set", args.reward),
@@ -523,7 +540,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         mask = info["gear_mask"]
         reward_sum, episodes, mpg_sum, collisions = 0.0, 0, 0.0, 0
         for k in range(steps_per_cycle):
-            act = learner.act(obs, mask, deterministic=False)
+            act = learner.act(obs, mask, deterministic=False, gear_explore=loop.gear_explore)
             torque_nm = np.clip(act.torque_norm, -1.0, 1.0).astype(np.float64) * torque_scale
             obs2, reward, term, trunc, info2 = env.step((torque_nm, act.gear_cmd - 1))
             done = term | trunc

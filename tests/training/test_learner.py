@@ -158,3 +158,38 @@ def test_policy_loss_ignores_padded_and_terminal_states(small_config):
     b = Learner(small_config, OBS_MEAN, OBS_STD, seed=7).update(replace(batch, obs=obs))
     for key in ("losses/critic", "losses/policy", "mpo/kl_mean", "mpo/kl_q_rel"):
         assert a[key] == pytest.approx(b[key], rel=1e-5, abs=1e-7), key
+
+
+def test_gear_exploration_mixes_uniform_over_allowed_commands_and_logs_the_mixture(small_config):
+    from training import losses
+
+    learner = Learner(small_config, OBS_MEAN, OBS_STD, seed=0)
+    n = 4000
+    obs = np.tile(OBS_MEAN.astype(np.float32), (n, 1))
+    mask = np.ones((n, 3), np.float32)
+    mask[n // 2 :, 0] = 0.0  # second half: downshift not allowed
+    with torch.no_grad():
+        out = learner.actor(torch.as_tensor(obs), torch.as_tensor(mask))
+        p = torch.softmax(out.gear_logits, dim=-1).numpy()
+    eps = 0.3
+    act = learner.act(obs, mask, deterministic=False, gear_explore=eps)
+    # the logged log mu is the mixture's probability of the command taken
+    for rows, n_allowed in ((slice(0, n // 2), 3), (slice(n // 2, n), 2)):
+        g = act.gear_cmd[rows]
+        want = (1 - eps) * p[rows][np.arange(g.size), g] + eps / n_allowed
+        np.testing.assert_allclose(np.exp(act.log_mu_d[rows]), want, rtol=1e-5)
+    assert (act.gear_cmd[n // 2 :] != 0).all()  # never a masked command
+    # frequencies follow the mixture, not the policy alone
+    freq = np.bincount(act.gear_cmd[: n // 2], minlength=3) / (n // 2)
+    mix = (1 - eps) * p[: n // 2].mean(axis=0) + eps / 3
+    np.testing.assert_allclose(freq, mix, atol=0.04)
+    # epsilon 0 is the policy itself; a mask with one allowed command gives it probability 1
+    lp = torch.log_softmax(out.gear_logits, dim=-1)
+    torch.testing.assert_close(losses.epsilon_uniform_log_probs(lp, torch.as_tensor(mask), 0.0), lp)
+    one = torch.tensor([[0.0, 1.0, 0.0]]).expand(n, 3)
+    lp1 = torch.log_softmax(out.gear_logits.masked_fill(one < 0.5, -math.inf), dim=-1)
+    mixed = losses.epsilon_uniform_log_probs(lp1, one, eps)
+    torch.testing.assert_close(mixed[:, 1], torch.zeros(n))
+    torch.testing.assert_close(mixed[:, [0, 2]], lp1[:, [0, 2]])  # masked: as the actor
+    with pytest.raises(ValueError, match="gear_explore"):
+        learner.act(obs, mask, deterministic=False, gear_explore=1.0)

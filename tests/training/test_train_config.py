@@ -95,3 +95,17 @@ def test_every_field_has_a_docstring():
         for f in dataclasses.fields(cls):
             block = src.split(f"    {f.name}:", 1)[1].split("\n", 2)
             assert block[1].strip().startswith('"""'), f"{cls.__name__}.{f.name} lacks a docstring"
+
+
+def test_loop_flags_reach_the_loop_config_and_bad_values_are_named():
+    from training.train import TrainLoopConfig, _loop_config, build_parser
+
+    args = build_parser().parse_args(
+        ["--out", "x", "--gear-explore", "0.05", "--gear-decision-steps", "10"]
+    )
+    loop = _loop_config(args)
+    assert loop.gear_explore == 0.05 and loop.gear_decision_steps == 10
+    assert TrainLoopConfig().gear_explore == 0.0  # the paper samples pi itself
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="gear_explore"):
+            TrainLoopConfig(gear_explore=bad)
