@@ -78,6 +78,12 @@ class TrainLoopConfig:
     cycle, 0 = none (and no behaviour cloning data either: the run starts from scratch)."""
     eval_rmse_max: float = 0.40
     """Acceleration RMSE bound (m/s²) for a policy to count as best (issue 5 target)."""
+    eval_every_updates: int = 0
+    """Also score the actor every this many learner updates inside a training cycle (rows in
+    probes.csv; a better score replaces best.pt), 0 = only at cycle ends. MPO runs here peak
+    and then collapse within one cycle (docs/training.md): evaluating only at cycle ends picks
+    from 2-3 points of a curve whose peak lies between them. Probes use no random state the
+    training uses, so a run with probes trains exactly as one without."""
     gear_explore: float = 0.0
     """Gear exploration epsilon of the behaviour policy: the acting gear command is drawn from
     (1 - epsilon) pi + epsilon uniform(allowed) (log mu is the mixture's, so Retrace corrects
@@ -94,7 +100,7 @@ class TrainLoopConfig:
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 1")
-        for name in ("critic_warmup_updates", "bc_steps"):
+        for name in ("critic_warmup_updates", "bc_steps", "eval_every_updates"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 0")
@@ -168,6 +174,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="gear decision period in control steps (shifts masked in between; default 1)",
     )
     p.add_argument(
+        "--eval-every-updates",
+        type=int,
+        metavar="N",
+        help="also evaluate every N learner updates within a cycle (probes.csv; default 0: "
+        "only at cycle ends)",
+    )
+    p.add_argument(
         "--gear-explore",
         type=float,
         metavar="EPSILON",
@@ -189,6 +202,7 @@ def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
             "baseline_seed_steps",
             "gear_decision_steps",
             "gear_explore",
+            "eval_every_updates",
         )
         if getattr(args, k) is not None
     }
@@ -443,8 +457,15 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     def elapsed() -> float:
         return wall_offset + (time.perf_counter() - t_start)
 
-    def evaluate_and_record(cycle_idx: int, train_stats: dict[str, float]) -> None:
-        """Score the current actor, write the CSV row and the checkpoints for ``cycle_idx``."""
+    def evaluate_and_record(
+        cycle_idx: float, train_stats: dict[str, float], probe: bool = False
+    ) -> None:
+        """Score the current actor, write the CSV row and the checkpoints for ``cycle_idx``.
+
+        A probe (``probe=True``, inside a cycle: ``cycle_idx`` = cycles done + the fraction of
+        this one) writes its row and, if it is the best so far, best.pt; it leaves the cycle
+        count and last.pt (the resume point) alone.
+        """
         res = _evaluate(learner.actor, eval_cycle, params, torque_scale, loop.gear_decision_steps)
         m = res.metrics
         gain = 100.0 * (m.mpg / base_mpg - 1.0)
@@ -453,11 +474,13 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             learner.actor, eval_cycle, params, args.reward, torque_scale, loop.gear_decision_steps
         )
         is_best = s > float(run["best_score"]) or (cycle_idx == 0 and run["best_cycle"] < 0)
-        run["training_cycles"] = cycle_idx
-        run["env_steps"] = int(env_steps)
+        if not probe:
+            run["training_cycles"] = int(cycle_idx)
+            run["env_steps"] = int(env_steps)
         run["wall_time_s"] = elapsed()
         if is_best:
             run["best_cycle"] = cycle_idx
+            run["best_updates"] = learner.num_updates
             run["best_score"] = s
             run["best_eval"] = {
                 "mpg": float(m.mpg),
@@ -501,9 +524,11 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         plot_curves(csv_path, png_path, title=f"{out.name}: reward {args.reward}, seed {args.seed}")
         if is_best:
             save_checkpoint(best_path, learner, None, run)
-        save_checkpoint(last_path, learner, replay, run)
+        if not probe:
+            save_checkpoint(last_path, learner, replay, run)
         log(
-            f"cycle {cycle_idx}: eval MPG {m.mpg:.3f} ({gain:+.2f} %), RMSE {m.accel_rmse:.3f}, "
+            f"{'probe' if probe else 'cycle'} {cycle_idx:g}: eval MPG {m.mpg:.3f} "
+            f"({gain:+.2f} %), RMSE {m.accel_rmse:.3f}, "
             f"shifts {m.shifts}, collisions {m.collisions}, reward/step {eval_r:.4f}; train "
             f"reward/step {row['train_reward_mean']:.4f}, {learner.num_updates} updates"
             + (" [best]" if is_best else "")
@@ -579,6 +604,10 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                 if not all(math.isfinite(v) for v in last_metrics.values()):
                     bad = {k: v for k, v in last_metrics.items() if not math.isfinite(v)}
                     raise RuntimeError(f"update {learner.num_updates}: non-finite metrics {bad}")
+                every = loop.eval_every_updates
+                if every and learner.num_updates % every == 0 and k < steps_per_cycle - 1:
+                    done_frac = round((k + 1) / steps_per_cycle, 4)
+                    evaluate_and_record(cycle_idx - 1 + done_frac, {}, probe=True)
             if k % 500 == 499:
                 bar.update(500)
         bar.update(steps_per_cycle % 500)
@@ -623,7 +652,8 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         )
         rep = export_policy(best_learner.actor, args.export, meta)
         log(
-            f"exported cycle {brun['training_cycles']} ({brun['best_eval']}) to {rep.path} "
+            f"exported cycle {brun['best_cycle']:g}, update {best_learner.num_updates} "
+            f"({brun['best_eval']}) to {rep.path} "
             f"sha256 {rep.sha256[:16]}…, manifest {rep.manifest_path}"
         )
     return 0

@@ -97,13 +97,14 @@ def test_export_loads_in_the_controller_runtime(exported_run):
     assert np.isfinite(torque).all() and gear[0] in (-1, 0, 1)
 
 
-def test_resume_continues_identically(tmp_path, slice_csv):
+@pytest.mark.parametrize("extra", [(), ("--eval-every-updates", "4")], ids=["ends", "probes"])
+def test_resume_continues_identically(tmp_path, slice_csv, extra):
     straight, split = tmp_path / "straight", tmp_path / "split"
-    assert main(tiny_args(slice_csv, straight, 2)) == 0
-    assert main(tiny_args(slice_csv, split, 1)) == 0
-    assert main(tiny_args(slice_csv, split, 2, "--resume")) == 0
+    assert main(tiny_args(slice_csv, straight, 2, *extra)) == 0
+    assert main(tiny_args(slice_csv, split, 1, *extra)) == 0
+    assert main(tiny_args(slice_csv, split, 2, "--resume", *extra)) == 0
     a, b = read_rows(straight / "curves.csv"), read_rows(split / "curves.csv")
-    assert len(a) == len(b) == 3
+    assert len(a) == len(b) == (3 if not extra else len(a)) >= 3
     for ra, rb in zip(a, b):
         for col in CSV_COLUMNS:
             if col != "wall_time_s":
@@ -136,3 +137,29 @@ def test_score_requires_rmse_bound_and_no_collision():
     assert score(12.0, 0.30, 1, 0.40) == -math.inf
     assert score(-3.0, 0.20, 0, 0.40) == -3.0
     assert score(float("nan"), 0.20, 0, 0.40) == -math.inf
+
+
+def test_probes_inside_a_cycle_log_rows_and_leave_training_unchanged(tmp_path, slice_csv):
+    plain, probed = tmp_path / "plain", tmp_path / "probed"
+    assert main(tiny_args(slice_csv, plain, 1)) == 0
+    assert main(tiny_args(slice_csv, probed, 1, "--eval-every-updates", "4")) == 0
+    a, b = read_rows(plain / "curves.csv"), read_rows(probed / "curves.csv")
+    cycles = [r["cycle"] for r in b]
+    probes = [c for c in cycles if c not in (0.0, 1.0)]
+    assert [r["cycle"] for r in a] == [0.0, 1.0] and len(probes) >= 2
+    assert cycles == sorted(cycles) and all(0.0 < c < 1.0 for c in probes)
+    assert all(r["learner_updates"] % 4 == 0 for r in b if r["cycle"] in probes)
+    # the cycle-end rows and the final weights are those of the run without probes
+    ends = [r for r in b if r["cycle"] in (0.0, 1.0)]
+    for ra, rb in zip(a, ends):
+        assert ra["eval_mpg"] == rb["eval_mpg"] and ra["learner_updates"] == rb["learner_updates"]
+    la = load_checkpoint(plain / "last.pt")["learner"]
+    lb = load_checkpoint(probed / "last.pt")["learner"]
+    for part in ("actor", "critic"):
+        for k, v in la[part].items():
+            assert torch.equal(v, lb[part][k]), (part, k)
+    # best.pt is the best-scoring row, probes included
+    best_row = max(b, key=lambda r: (r["eval_score"], -r["cycle"]))
+    best = load_checkpoint(probed / "best.pt")
+    assert best["run"]["best_cycle"] == pytest.approx(best_row["cycle"])
+    assert best["learner"]["num_updates"] == best["run"]["best_updates"]
