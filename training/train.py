@@ -605,7 +605,12 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                     bad = {k: v for k, v in last_metrics.items() if not math.isfinite(v)}
                     raise RuntimeError(f"update {learner.num_updates}: non-finite metrics {bad}")
                 every = loop.eval_every_updates
-                if every and learner.num_updates % every == 0 and k < steps_per_cycle - 1:
+                if (
+                    every
+                    and learner.num_updates % every == 0
+                    and learner.num_updates > loop.critic_warmup_updates  # the actor moves
+                    and k < steps_per_cycle - 1
+                ):
                     done_frac = round((k + 1) / steps_per_cycle, 4)
                     evaluate_and_record(cycle_idx - 1 + done_frac, {}, probe=True)
             if k % 500 == 499:
