@@ -98,7 +98,8 @@ def truncate_rows(path: Path, last_cycle: int) -> int:
 
 
 def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
-    """Four panels against learner updates: MPG gain, accel RMSE, shifts, train reward."""
+    """Four panels against training cycles (probes between them): MPG gain, accel RMSE, shifts,
+    reward per step (eval, and the exploring training reward per cycle); the best score starred."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -113,14 +114,27 @@ def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
         ("eval_mpg_gain_pct", "eval MPG vs baseline [%]", 10.0),
         ("eval_accel_rmse", "eval accel RMSE [m/s²]", 0.40),
         ("eval_shifts", "eval shifts [-]", None),
-        ("train_reward_mean", "train reward per step [-]", None),
+        ("eval_reward_mean", "reward per step [-]", None),
     )
+    finite = [r for r in rows if math.isfinite(r["eval_score"])]
+    best = max(finite, key=lambda r: r["eval_score"]) if finite else None
     for ax, (col, label, limit) in zip(axes.flat, panels):
-        ax.plot(x, [r[col] for r in rows], marker="o", ms=3)
+        ax.plot(x, [r[col] for r in rows], marker="o", ms=3, label="eval")
+        if best is not None:
+            ax.plot([best["cycle"]], [best[col]], "r*", ms=11, label="best score")
         if limit is not None:
             ax.axhline(limit, color="gray", ls="--", lw=0.8)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    trained = [r for r in rows if math.isfinite(r["train_reward_mean"])]
+    axes[1, 1].plot(
+        [r["cycle"] for r in trained],
+        [r["train_reward_mean"] for r in trained],
+        "s",
+        ms=5,
+        label="train (exploring, per cycle)",
+    )
+    axes[1, 1].legend(fontsize=8)
     for ax in axes[1]:
         ax.set_xlabel("training cycle (0 = warm start)")
     fig.suptitle(title or csv_path.parent.name)

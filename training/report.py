@@ -218,10 +218,10 @@ def _markdown(doc: dict[str, Any], rows: dict[str, dict[str, ReportRow]]) -> str
         lines.append(
             f"- **{_label(key)}**: `{info['path']}` sha256 `{info['sha256'][:16]}…`, reward set "
             f"{info.get('reward_set')}, trained by `{prov.get('command', '?')}` (seed "
-            f"{prov.get('seed', '?')}, commit {prov.get('git_commit', '?')}, "
-            f"{float(prov.get('wall_time_s', math.nan)) / 60:.1f} min, "
-            f"{prov.get('training_cycles', '?')} cycles, "
-            f"{prov.get('learner_updates', '?')} updates)"
+            f"{prov.get('seed', '?')}, commit {prov.get('git_commit', '?')}); picked at learner "
+            f"update {prov.get('learner_updates', '?')}, "
+            f"{float(prov.get('wall_time_s', math.nan)) / 60:.1f} min into the run with "
+            f"{prov.get('training_cycles', '?')} whole training cycles done"
         )
     lines.append("")
     for cycle, rs in rows.items():
