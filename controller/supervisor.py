@@ -12,7 +12,7 @@ touches no bus, does no logging and keeps no hidden state. Time enters only as
 same sequence of inputs gives the same commands, which is what the tests, the log replays and
 the fuzzers rely on.
 
-Modes (docs/safety.md, ``../shared/docs/safety_anchors.md`` part B):
+Modes (docs/safety.md, ``docs/design/safety_anchors.md`` part B):
 
 * ``PASSIVE``: the default. Hand-back command: TSC1 override disabled (00b), TC1 "take no
   action", XBR inactive. The driver's demand reaches the engine unchanged.

@@ -82,11 +82,13 @@ def test_every_repository_path_the_docs_name_exists():
     """A path in backticks (`dir/file.ext`) in the README or docs/ must exist in the checkout."""
     pattern = re.compile(r"`((?:[\w.-]+/)+[\w.-]+\.(?:md|py|csv|onnx|dbc|json|txt|png))`")
     missing = []
+    # docs/design/ holds copied research notes that name files of other projects' repositories
     for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
         for m in pattern.finditer(doc.read_text()):
             rel = m.group(1)
             if rel.startswith(("runs/", "DIR/")):
                 continue  # made by a command the doc tells you to run
-            if not (ROOT / rel).exists():
+            inside = (ROOT / rel).resolve().is_relative_to(ROOT.resolve())
+            if not inside or not (ROOT / rel).exists():  # outside the checkout = missing in CI
                 missing.append(f"{doc.relative_to(ROOT)}: {rel}")
     assert not missing, missing
