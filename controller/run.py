@@ -291,8 +291,9 @@ class Controller:
         self.cycles = 0
         self.latencies_us: list[float] = []
         self.cpu_us: list[float] = []
-        """CPU time this thread spent on each cycle: the wall latency minus this is time the
-        OS gave to other processes (on a shared HIL host, not the controller's own cost)."""
+        """CPU time this thread spent on each cycle (pipeline and sends): the wall latency minus
+        this is time the OS gave to other processes (on a shared HIL host, not the controller's
+        own cost)."""
         self.modes: dict[str, int] = {}
         self.transitions: list[str] = []
         self.command = sv.handback_command(sv.Mode.PASSIVE)
@@ -326,7 +327,8 @@ class Controller:
         frames.append(self.enc.status(cmd, self.pipeline.model_verified))
         return frames
 
-    def run_cycle(self, t_trigger: float, cpu_trigger: float) -> None:
+    def run_cycle(self, t_trigger: float) -> None:
+        cpu_start = time.thread_time()
         self.cycles += 1
         res = self.pipeline.cycle(self.inputs.readings(self.now_s))
         self.command = res.command
@@ -335,7 +337,7 @@ class Controller:
             self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")
         self._send(self._commands(res.command, res.action))
         self.latencies_us.append((time.perf_counter() - t_trigger) * 1e6)
-        self.cpu_us.append((time.thread_time() - cpu_trigger) * 1e6)
+        self.cpu_us.append((time.thread_time() - cpu_start) * 1e6)
 
     def watchdog(self, wall_since_trigger_s: float) -> None:
         """No trigger for too long: age everything by the wall time and let the supervisor act."""
@@ -399,7 +401,6 @@ class Controller:
             timeout = max(0.0, min(next_repeat - now_wall, tick))
             msg = self.port.recv(timeout)
             t_rx = time.perf_counter()
-            cpu_rx = time.thread_time()
             now_wall = time.monotonic()
             if msg is not None:
                 self.last_frame_wall = now_wall
@@ -408,7 +409,7 @@ class Controller:
                 name = self.inputs.ingest(msg, self.now_s + self.period_s)
                 if name == TRIGGER:
                     self.last_trigger_wall = now_wall
-                    self.run_cycle(t_rx, cpu_rx)
+                    self.run_cycle(t_rx)
                     if self.command.exit_requested:
                         return 3
                     if max_cycles is not None and self.cycles >= max_cycles:

@@ -88,6 +88,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         fmt = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"checkpoint {path}: format {fmt!r}, expected {FORMAT!r}")
+    run = payload.get("run")
+    if run and "gear_decision_steps" not in run:  # recorded before the key existed: in "loop"
+        run["gear_decision_steps"] = run.get("loop", {}).get("gear_decision_steps", 1)
     return payload
 
 

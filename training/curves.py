@@ -116,8 +116,8 @@ def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
         ("eval_shifts", "eval shifts [-]", None),
         ("eval_reward_mean", "reward per step [-]", None),
     )
-    finite = [r for r in rows if math.isfinite(r["eval_score"])]
-    best = max(finite, key=lambda r: r["eval_score"]) if finite else None
+    marked = [r for r in rows if r["is_best"] == 1.0]
+    best = marked[-1] if marked else None  # the trainer marks each new best: the last one holds
     for ax, (col, label, limit) in zip(axes.flat, panels):
         ax.plot(x, [r[col] for r in rows], marker="o", ms=3, label="eval")
         if best is not None:

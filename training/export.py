@@ -681,10 +681,7 @@ def _resolve(
         ),
         reward_set=str(pick("reward_set", "reward_set", "--reward-set")),
         provenance=prov,
-        # the run record's key (both trainers); checkpoints from before it have it in "loop"
-        gear_decision_steps=int(
-            run.get("gear_decision_steps", run.get("loop", {}).get("gear_decision_steps", 1))
-        ),
+        gear_decision_steps=int(run.get("gear_decision_steps", 1)),  # see load_checkpoint
     )
 
 

@@ -80,7 +80,8 @@ class TrainLoopConfig:
     """Acceleration RMSE bound (m/s²) for a policy to count as best (issue 5 target)."""
     eval_every_updates: int = 0
     """Also score the actor every this many learner updates inside a training cycle (rows in
-    probes.csv; a better score replaces best.pt), 0 = only at cycle ends. MPO runs here peak
+    curves.csv with a fractional cycle; a better score replaces best.pt), 0 = only at cycle
+    ends. MPO runs here peak
     and then collapse within one cycle (docs/training.md): evaluating only at cycle ends picks
     from 2-3 points of a curve whose peak lies between them. Probes use no random state the
     training uses, so a run with probes trains exactly as one without."""
@@ -177,8 +178,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-every-updates",
         type=int,
         metavar="N",
-        help="also evaluate every N learner updates within a cycle (probes.csv; default 0: "
-        "only at cycle ends)",
+        help="also evaluate every N learner updates within a cycle (rows in curves.csv; "
+        "default 0: only at cycle ends)",
     )
     p.add_argument(
         "--gear-explore",

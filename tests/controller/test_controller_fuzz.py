@@ -108,7 +108,7 @@ def test_random_frames_never_raise_and_never_leave_the_envelope():
                     )
             while (msg := port.recv(0.0)) is not None:
                 if ctl.inputs.ingest(msg, ctl.now_s + ctl.period_s) == TRIGGER:
-                    ctl.run_cycle(0.0, 0.0)
+                    ctl.run_cycle(0.0)
                     r = ctl.inputs.readings(ctl.now_s)
                     inputs = pipeline.supervisor_inputs(r)
                     if not sv.command_in_envelope(ctl.command, inputs, pipeline.limits):

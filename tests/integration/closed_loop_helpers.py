@@ -5,9 +5,13 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import can
 from cycle_files import write_trapezoid_cycle
+
+from controller.codec import Codec
 
 
 def write_short_cycle(path: Path, cruise_mps: float = 14.0) -> Path:
@@ -78,12 +82,6 @@ def wait_for_controlled_periods(url: str, n: int, proc: subprocess.Popen, timeou
     Fault-injection tests wait on this instead of a sleep: process start-up (imports, JIT,
     the plant's wait for the controller) takes a different time on every machine.
     """
-    import time
-
-    import can
-
-    from controller.codec import Codec
-
     codec = Codec.load()
     tsc1_id, trigger_id = codec["TSC1"].frame_id, codec["CCVS1"].frame_id
     in_control, periods = False, 0

@@ -300,3 +300,14 @@ def test_large_gear_logits_are_judged_by_their_probabilities(tmp_path):
     with torch.no_grad():
         logits = a(torch.from_numpy(obs), torch.from_numpy(mask)).gear_logits.numpy()
     assert np.abs(logits[mask > 0.5]).max() > 20.0  # really large logits
+
+
+def test_run_records_from_before_the_decision_period_key_still_load(tmp_path, small_config):
+    from training.checkpoint import load_checkpoint
+    from training.learner import Learner
+
+    learner = Learner(small_config, OBS_MEAN, OBS_STD, seed=0)
+    old = save_checkpoint(tmp_path / "old.pt", learner, None, {"loop": {"gear_decision_steps": 10}})
+    assert load_checkpoint(old)["run"]["gear_decision_steps"] == 10
+    new = save_checkpoint(tmp_path / "new.pt", learner, None, {"gear_decision_steps": 5})
+    assert load_checkpoint(new)["run"]["gear_decision_steps"] == 5
