@@ -89,8 +89,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         fmt = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"checkpoint {path}: format {fmt!r}, expected {FORMAT!r}")
     run = payload.get("run")
-    if run and "gear_decision_steps" not in run:  # recorded before the key existed: in "loop"
-        run["gear_decision_steps"] = run.get("loop", {}).get("gear_decision_steps", 1)
+    if run and "loop" in run and "gear_decision_steps" not in run:
+        # a training run recorded before the key existed kept the period in its loop settings
+        run["gear_decision_steps"] = run["loop"].get("gear_decision_steps", 1)
     return payload
 
 
