@@ -25,9 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can
 
+from canlog import pipeline, sinks, sources, synth
+from canlog.frames import concat_batches
 from controller import layout
-from controller.logdecode import pipeline, sinks, sources, synth
-from controller.logdecode.frames import concat_batches
 
 
 def _rate(n: int, dt: float) -> float:
@@ -90,7 +90,7 @@ def rss_check(workdir: Path, layouts, frames: int) -> None:
     # VmHWM of the child itself: ru_maxrss of a child would include this (big) process's
     # memory at fork time.
     code = (
-        "import sys; from controller.logdecode.cli import decode_main; "
+        "import sys; from canlog.cli import decode_main; "
         "rc = decode_main(sys.argv[1:]); "
         "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0]; "
         "print(hwm.split()[1], file=sys.stderr); sys.exit(rc)"

@@ -48,7 +48,7 @@ def _env() -> dict:
 
 def start_hub() -> tuple[subprocess.Popen, str]:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "controller.cli", "hub", "--port", "0"],
+        [sys.executable, "-m", "ecoshift.cli", "hub", "--port", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

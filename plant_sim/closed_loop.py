@@ -23,7 +23,7 @@ DEFAULT_POLICY = Path(__file__).parents[1] / "policies" / "rl_a.onnx"
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "controller.cli", *args]
+    return [sys.executable, "-m", "ecoshift.cli", *args]
 
 
 def run_closed_loop(

@@ -11,7 +11,7 @@ import time
 def start_hub_process() -> tuple[subprocess.Popen, str]:
     """Start ``ecoshift hub --port 0`` and return (process, ws URL) once it listens."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "controller.cli", "hub", "--port", "0"],
+        [sys.executable, "-m", "ecoshift.cli", "hub", "--port", "0"],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,

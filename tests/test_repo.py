@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 import controller
-from controller.cli import COMMANDS
+from ecoshift.cli import COMMANDS
 
 ROOT = Path(__file__).parents[1]
 
@@ -62,7 +62,7 @@ def test_every_cli_command_resolves():
 
 def test_cli_help_lists_commands():
     out = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "--help"],
+        [sys.executable, "-m", "ecoshift.cli", "--help"],
         capture_output=True,
         text=True,
         check=True,
@@ -73,7 +73,7 @@ def test_cli_help_lists_commands():
 
 def test_unknown_command_is_an_error():
     r = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "fly"], capture_output=True, text=True
+        [sys.executable, "-m", "ecoshift.cli", "fly"], capture_output=True, text=True
     )
     assert r.returncode == 2 and "unknown command 'fly'" in r.stderr
 

@@ -35,7 +35,7 @@ MANIFEST_FORMAT = "ecoshift.collect-manifest/1"
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "controller.cli", *args]
+    return [sys.executable, "-m", "ecoshift.cli", *args]
 
 
 def _sha256(path: Path) -> str:

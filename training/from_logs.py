@@ -1,7 +1,7 @@
 """CAN logs -> transitions (s, a, mu(a|s), r, s', terminal/truncated) for offline learning.
 
 Pure numpy (no torch). Logs are read and decoded by the project's decoder
-(``controller.logdecode``: python-can's formats, J1939 not-available values as missing, BAM
+(``canlog``: python-can's formats, J1939 not-available values as missing, BAM
 reassembled, bad records and unknown IDs counted), then aligned to control periods:
 
 * **Periods.** Every CCVS1 (the plant's trigger frame, ``docs/closed_loop.md``) starts control
@@ -237,7 +237,7 @@ class QualityReport:
     notes: list[str] = field(default_factory=list)
 
     def merge_decode(self, path: Path, summary) -> None:
-        """Add one file's decode summary (``controller.logdecode.DecodeSummary``)."""
+        """Add one file's decode summary (``canlog.DecodeSummary``)."""
         self.files.append(
             {"path": str(path), "frames": int(summary.frames), "bad_records": summary.bad_count}
         )
@@ -439,8 +439,8 @@ def transitions_from_log(
     report: QualityReport | None = None,
 ) -> tuple[list[LogSegment], QualityReport]:
     """Decode one log and rebuild its transitions (see the module docstring)."""
+    from canlog import DecodeOptions, decode_file
     from controller.layout import default_dbc_path
-    from controller.logdecode import DecodeOptions, decode_file
 
     path = Path(path)
     if not path.is_file():

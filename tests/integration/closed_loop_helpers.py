@@ -20,7 +20,7 @@ def write_short_cycle(path: Path, cruise_mps: float = 14.0) -> Path:
 
 
 def cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "controller.cli", *args]
+    return [sys.executable, "-m", "ecoshift.cli", *args]
 
 
 def start_controller(url: str, policy: str, out_json: Path, *extra: str) -> subprocess.Popen:

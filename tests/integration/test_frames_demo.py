@@ -8,7 +8,7 @@ import sys
 
 def test_demo_exchanges_and_decodes_frames():
     r = subprocess.run(
-        [sys.executable, "-m", "controller.cli", "bus-demo"],
+        [sys.executable, "-m", "ecoshift.cli", "bus-demo"],
         capture_output=True,
         text=True,
         timeout=120,

@@ -105,7 +105,7 @@ def test_transitions_match_the_plant_trace(drive):
     assert rep.supervisor_changed == rep.mu.get("dirac", 0) > 0
     assert rep.supervisor_changed_torque + rep.supervisor_changed_gear >= rep.supervisor_changed
     tr = dict(np.load(drive["trace"]))
-    from controller.logdecode import decode_file
+    from canlog import decode_file
 
     tables, _ = decode_file(drive["ours"], "dbc/ecoshift.dbc")
     t_first = tables["CCVS1"].timestamp_s[0]  # the plant stamps start_wall + sim time

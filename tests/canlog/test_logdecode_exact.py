@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from logdecode_helpers import to_messages, write_log
 
+from canlog import decode_file, synth
 from controller import j1939
-from controller.logdecode import decode_file, synth
 
 N = 120_000
 

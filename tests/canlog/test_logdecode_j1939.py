@@ -5,8 +5,8 @@ from __future__ import annotations
 import cantools
 import pytest
 
-from controller.logdecode import decode_file
-from controller.logdecode.pipeline import DecodeOptions
+from canlog import decode_file
+from canlog.pipeline import DecodeOptions
 
 
 def _log(tmp_path, lines: list[str], name="run.log"):
@@ -195,9 +195,9 @@ def test_pgn_keys_match_j1939_pgn_key_for_any_id() -> None:
     """The vectorised PGN key is ``controller.j1939.pgn_key`` for every kind of 29-bit ID."""
     import numpy as np
 
+    from canlog.frames import FrameListBuilder
+    from canlog.matching import UNKNOWN, Matcher
     from controller import j1939
-    from controller.logdecode.frames import FrameListBuilder
-    from controller.logdecode.matching import UNKNOWN, Matcher
 
     rng = np.random.default_rng(0)
     ids = rng.integers(0, 1 << 29, 20_000).tolist()

@@ -19,12 +19,12 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from canlog import matching, sources
+from canlog.decoded import MessageChunk, MessageTable
+from canlog.frames import KIND_ERROR, KIND_REMOTE, FrameBatch
+from canlog.summary import DecodeSummary, FileStats, MessageStats
+from canlog.vdecode import MessageDecoder
 from controller import layout
-from controller.logdecode import matching, sources
-from controller.logdecode.decoded import MessageChunk, MessageTable
-from controller.logdecode.frames import KIND_ERROR, KIND_REMOTE, FrameBatch
-from controller.logdecode.summary import DecodeSummary, FileStats, MessageStats
-from controller.logdecode.vdecode import MessageDecoder
 
 
 @dataclass(frozen=True)
@@ -125,7 +125,7 @@ class Decoder:
             keep = np.isin(batch.channel, np.array(codes, np.uint16))
             other = len(batch) - int(np.count_nonzero(keep))
             if other:
-                from controller.logdecode.frames import take
+                from canlog.frames import take
 
                 batch = take(batch, np.flatnonzero(keep))
         n = len(batch)
@@ -216,8 +216,8 @@ class Transport:
         self.priority: dict[int, int] = {}
 
     def feed(self, tp) -> FrameBatch | None:
+        from canlog.frames import FrameListBuilder
         from controller import j1939
-        from controller.logdecode.frames import FrameListBuilder
 
         out = FrameListBuilder()
         ts, ids, lengths, data = tp

@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from canlog.frames import KIND_DATA, FrameBatch
 from controller import j1939
 from controller.layout import MessageLayout
-from controller.logdecode.frames import KIND_DATA, FrameBatch
 
 MATCH_MODES = ("pgn", "pgn-sa", "id")
 

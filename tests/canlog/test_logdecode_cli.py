@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 from logdecode_helpers import to_messages, write_log
 
-from controller.logdecode import decode_file, synth
-from controller.logdecode.cli import decode_main, plot_main
+from canlog import decode_file, synth
+from canlog.cli import decode_main, plot_main
 
 
 @pytest.fixture
@@ -139,7 +139,7 @@ def test_progress_bar_when_asked(log_path, capsys) -> None:
 
 def test_imports_stay_light() -> None:
     code = (
-        "import sys, controller.logdecode, controller.logdecode.cli;"
+        "import sys, canlog, canlog.cli;"
         "bad = [m for m in ('torch', 'pyarrow', 'matplotlib') if m in sys.modules];"
         "print(bad); sys.exit(1 if bad else 0)"
     )

@@ -18,8 +18,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from logdecode_dbcgen import dbc_text, random_message_signals
 
+from canlog.vdecode import MessageDecoder
 from controller import j1939, layout
-from controller.logdecode.vdecode import MessageDecoder
 
 
 def _check(db, rng: np.random.Generator, n: int) -> int:

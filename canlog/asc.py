@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.logdecode.candump import _decimal, _hex_bytes
-from controller.logdecode.frames import (
+from canlog.candump import _decimal, _hex_bytes
+from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
     KIND_REMOTE,
@@ -28,7 +28,7 @@ from controller.logdecode.frames import (
     FrameListBuilder,
     concat_batches,
 )
-from controller.logdecode.textscan import split_lines
+from canlog.textscan import split_lines
 
 _DLC2LEN = [0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64]
 _HEADER_RE = re.compile(
@@ -288,7 +288,7 @@ def _parse_segment(seg: _Segment, path: str) -> FrameBatch:
 
 
 def _gather_rows(text: np.ndarray, starts: np.ndarray, width: int) -> np.ndarray:
-    from controller.logdecode.candump import _gather_rows as gather
+    from canlog.candump import _gather_rows as gather
 
     return gather(text, starts, width)
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from canlog.frames import KIND_DATA, FrameBatch
 from controller.layout import MessageLayout
-from controller.logdecode.frames import KIND_DATA, FrameBatch
 
 
 def valid_payloads(

@@ -14,7 +14,7 @@ import binascii
 import gzip
 from collections.abc import Iterator
 
-from controller.logdecode.frames import (
+from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
     KIND_REMOTE,

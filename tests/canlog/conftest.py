@@ -5,8 +5,8 @@ from __future__ import annotations
 import cantools
 import pytest
 
+from canlog import synth
 from controller import layout
-from controller.logdecode import synth
 
 
 @pytest.fixture(scope="session")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.logdecode.decoded import MessageTable
+from canlog.decoded import MessageTable
 
 MAX_POINTS = 200_000
 

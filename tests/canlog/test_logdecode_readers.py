@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from logdecode_helpers import to_messages, write_log
 
-from controller.logdecode import sources
-from controller.logdecode.frames import KIND_ERROR, KIND_REMOTE, concat_batches
+from canlog import sources
+from canlog.frames import KIND_ERROR, KIND_REMOTE, concat_batches
 
 
 def read_ours(path, chunk_bytes=1 << 16, **kw):

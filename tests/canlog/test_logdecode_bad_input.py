@@ -9,8 +9,8 @@ import can
 import numpy as np
 from logdecode_helpers import to_messages, write_log
 
-from controller.logdecode import decode_file, decode_logs, synth
-from controller.logdecode.pipeline import DecodeOptions
+from canlog import decode_file, decode_logs, synth
+from canlog.pipeline import DecodeOptions
 
 SMALL_CHUNKS = DecodeOptions(chunk_bytes=4096)
 
@@ -206,7 +206,7 @@ def test_several_files_are_one_stream_with_their_own_line_numbers(tmp_path, proj
     a.write_text("(1.0) can0 0CF00400#FF7D7DE01A00FFFF\nbad line\n")
     with gzip.open(b, "wt") as fh:
         fh.write("(2.0) can0 0CF00400#FF7D7DE01A00FFFF\n(2.1) can0 0CF00400#FF7D7DE01A00FFFF\nx\n")
-    sink = __import__("controller.logdecode.pipeline", fromlist=["x"]).MemorySink()
+    sink = __import__("canlog.pipeline", fromlist=["x"]).MemorySink()
     summary = decode_logs([a, b], project_db, [sink])
     assert [(b_.path.endswith("a.log"), b_.line) for b_ in summary.bad] == [(True, 2), (False, 3)]
     assert sink.tables()["EEC1"].timestamp_s.tolist() == [1.0, 2.0, 2.1]

@@ -16,7 +16,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from controller.logdecode.frames import (
+from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
     KIND_REMOTE,
@@ -303,7 +303,7 @@ class BLFStream:
         else:
             out = concat_batches(parts)
             if len(parts) > 1:
-                from controller.logdecode.frames import take
+                from canlog.frames import take
 
                 order = np.argsort(np.concatenate(order_keys), kind="stable")
                 out = take(out, order)

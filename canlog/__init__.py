@@ -8,7 +8,7 @@ are null, and everything that could not be decoded is counted in the summary.
 
 Public API (torch-free; pyarrow and matplotlib are imported only when writing files / plots)::
 
-    from controller.logdecode import decode_logs, decode_file, DecodeOptions
+    from canlog import decode_logs, decode_file, DecodeOptions
     tables, summary = decode_file("run.log", "dbc/ecoshift.dbc")
     tables["EEC1"].as_float("EngSpeed")        # NaN where the engine said "not available"
     print(summary.render())
@@ -16,15 +16,15 @@ Public API (torch-free; pyarrow and matplotlib are imported only when writing fi
 See docs/decode.md.
 """
 
-from controller.logdecode.decoded import MessageTable
-from controller.logdecode.pipeline import (
+from canlog.decoded import MessageTable
+from canlog.pipeline import (
     DecodeOptions,
     Decoder,
     MemorySink,
     decode_file,
     decode_logs,
 )
-from controller.logdecode.summary import DecodeSummary
+from canlog.summary import DecodeSummary
 
 __all__ = [
     "DecodeOptions",

@@ -11,8 +11,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from canlog import matching
 from controller import layout
-from controller.logdecode import matching
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -63,7 +63,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args, messages=None):
-    from controller.logdecode.pipeline import DecodeOptions
+    from canlog.pipeline import DecodeOptions
 
     return DecodeOptions(
         match=args.match,
@@ -147,7 +147,7 @@ def decode_parser() -> argparse.ArgumentParser:
 
 def decode_main(argv: list[str] | None = None) -> int:
     args = decode_parser().parse_args(argv)
-    from controller.logdecode import pipeline, sinks, sources
+    from canlog import pipeline, sinks, sources
 
     pipeline.tune_malloc()
     messages = (
@@ -209,7 +209,7 @@ def plot_parser() -> argparse.ArgumentParser:
 
 def plot_main(argv: list[str] | None = None) -> int:
     args = plot_parser().parse_args(argv)
-    from controller.logdecode import pipeline, plot, sources
+    from canlog import pipeline, plot, sources
 
     pipeline.tune_malloc()
     names = [n.strip() for s in args.signal for n in s.split(",") if n.strip()]
@@ -240,5 +240,5 @@ def plot_main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover - manual use: python -m controller.logdecode.cli
+if __name__ == "__main__":  # pragma: no cover - manual use: python -m canlog.cli
     sys.exit(decode_main())

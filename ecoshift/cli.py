@@ -32,10 +32,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("training.export:main", "write a policy file (ONNX + manifest) from a checkpoint"),
     "report": ("training.report:main", "Table 2 report: baseline, DP, RL A, RL B (Markdown + PNG)"),
     "decode": (
-        "controller.logdecode.cli:decode_main",
+        "canlog.cli:decode_main",
         "decode CAN logs (candump/asc/blf/trc/csv, .gz) with a DBC to Parquet/CSV + summary",
     ),
-    "plot": ("controller.logdecode.cli:plot_main", "plot decoded signals of a CAN log to a PNG"),
+    "plot": ("canlog.cli:plot_main", "plot decoded signals of a CAN log to a PNG"),
     "hub": ("controller.hub:main", "host a virtual CAN bus on 127.0.0.1 (python-can-remote)"),
     "dbc": ("controller.dbc_info:main", "list the DBC's messages with J1939 IDs, rates, timeouts"),
     "bus-demo": ("controller.frames_demo:main", "two processes exchange and decode J1939 frames"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.logdecode.frames import (
+from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
     KIND_REMOTE,
@@ -19,7 +19,7 @@ from controller.logdecode.frames import (
     FrameBatch,
     FrameListBuilder,
 )
-from controller.logdecode.textscan import split_lines
+from canlog.textscan import split_lines
 
 CAN_ERR_FLAG = 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.logdecode.decoded import MessageChunk
-from controller.logdecode.pipeline import ChunkResult, Decoder, Sink, gap_limit_s
+from canlog.decoded import MessageChunk
+from canlog.pipeline import ChunkResult, Decoder, Sink, gap_limit_s
 
 FLUSH_CELLS = 2_000_000
 """Buffered values (rows x columns) per message before a row group is written."""

@@ -12,7 +12,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from controller.logdecode.frames import BadRecord, FrameBatch, empty_batch
+from canlog.frames import BadRecord, FrameBatch, empty_batch
 
 FORMATS = {".log": "candump", ".asc": "asc", ".blf": "blf", ".trc": "trc", ".csv": "csv"}
 
@@ -71,7 +71,7 @@ def work_items(
     fmt, gz = detect_format(path)
     spath = str(path)
     if fmt == "candump":
-        from controller.logdecode import candump
+        from canlog import candump
 
         def make(buf: memoryview) -> Work:
             # line numbers are chunk-relative; the pipeline adds the lines of earlier chunks
@@ -79,7 +79,7 @@ def work_items(
 
         yield from _text_works(spath, gz, chunk_bytes, make)
     elif fmt == "asc":
-        from controller.logdecode import asc
+        from canlog import asc
 
         state = asc.AscState(absolute=asc_absolute)
 
@@ -90,7 +90,7 @@ def work_items(
 
         yield from _text_works(spath, gz, chunk_bytes, make)
     elif fmt == "blf":
-        from controller.logdecode import blf
+        from canlog import blf
 
         fh = open_binary(path, gz)
         try:
@@ -106,7 +106,7 @@ def work_items(
         finally:
             fh.close()
     elif fmt in ("trc", "csv"):
-        from controller.logdecode import pycan
+        from canlog import pycan
 
         reader = pycan.read_trc if fmt == "trc" else pycan.read_csv
         try:
