@@ -55,8 +55,10 @@ def save_checkpoint(
     learner: Learner,
     replay: SequenceReplay | None = None,
     run: dict[str, Any] | None = None,
+    baseline_replay: SequenceReplay | None = None,
 ) -> Path:
-    """Atomically write a checkpoint to ``path``; returns the path."""
+    """Atomically write a checkpoint to ``path``; returns the path. ``baseline_replay`` is the
+    trainer's kept warm-start buffer (stored under ``"baseline_replay"`` when given)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -65,6 +67,8 @@ def save_checkpoint(
         "replay": None if replay is None else _replay_to_tensors(replay.state_dict()),
         "run": dict(run or {}),
     }
+    if baseline_replay is not None:
+        payload["baseline_replay"] = _replay_to_tensors(baseline_replay.state_dict())
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -95,9 +99,9 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     return payload
 
 
-def restore_replay(payload: dict[str, Any], replay: SequenceReplay) -> bool:
-    """Load the checkpoint's replay into ``replay``; False if the checkpoint has none."""
-    if payload.get("replay") is None:
+def restore_replay(payload: dict[str, Any], replay: SequenceReplay, key: str = "replay") -> bool:
+    """Load the checkpoint's replay ``key`` into ``replay``; False if the checkpoint has none."""
+    if payload.get(key) is None:
         return False
-    replay.load_state_dict(_replay_from_tensors(payload["replay"]))
+    replay.load_state_dict(_replay_from_tensors(payload[key]))
     return True

@@ -356,6 +356,13 @@ PRESETS: dict[str, TrainPreset] = {
             actor_lr=1e-4,
             sequences_per_batch=32,
             num_action_samples=20,
+            # KL bounds per update (docs/training.md "Why the runs collapsed"): Table 1's 0.1
+            # moved the policy ~18 nats per cycle, far beyond what the critic supports; the
+            # torque mean is held 10x tighter than the gear head, because under weights A
+            # every reward MPO gains by reshaping torque is bought with fuel.
+            epsilon_eta=0.01,
+            epsilon_mean=0.001,
+            epsilon_gear=0.01,
         ),
         replay=ReplayConfig(capacity_transitions=300_000, min_transitions_to_learn=2_000),
         max_learner_updates=15_000,

@@ -98,6 +98,10 @@ class Provenance:
     """The export command line."""
     export_git_commit: str = ""
     """Commit of the tree the export ran from (may differ from git_commit)."""
+    selection: str = ""
+    """How this checkpoint was chosen among the run's evaluations (the rule, the cycle it was
+    judged on, the pick and the final policy's figures), so a reader can tell a peak from the
+    end of the run and check that no held-out cycle took part."""
 
     def __post_init__(self) -> None:
         if not math.isfinite(self.wall_time_s) or self.wall_time_s < 0:
@@ -669,6 +673,7 @@ def _resolve(
         learner_updates=int(updates),
         export_command=shlex.join(["ecoshift", "export", *argv]),
         export_git_commit=_git_commit(),
+        selection=str(run.get("selection", "")),
     )
     return PolicyMetadata(
         torque_scale_nm=float(pick("torque_scale_nm", "torque_scale_nm", "--torque-scale-nm")),

@@ -143,6 +143,12 @@ class Learner:
         self.act_generator = torch.Generator().manual_seed(self.seed + 2)
         self.num_updates = 0
 
+    def set_value_offset(self, value: float) -> None:
+        """Start the critic and its target at ``value`` (e.g. r_mean / (1 - gamma) of the
+        warm-start data), see :meth:`training.networks.Critic.set_value_offset`."""
+        self.critic.set_value_offset(value)
+        self.target_critic.set_value_offset(value)
+
     # ------------------------------------------------------------------ acting
 
     @torch.no_grad()
@@ -240,11 +246,11 @@ class Learner:
         log_p_gear_tgt = torch.log_softmax(tgt.gear_logits, dim=-1)  # [S, 3]
         noise = torch.randn((s_count, cfg.num_action_samples), generator=generator)
         samples = tgt.mean[:, None] + tgt.std[:, None] * noise  # [S, M]
-        q_grid = self.target_critic.q_all_gears(obs_flat, samples)  # [S, M, 3]
+        q_grid = self.target_critic.q_all_gears(obs_flat, samples, gmask_flat)  # [S, M, 3]
         v = (log_p_gear_tgt.exp() * q_grid.mean(dim=1)).sum(-1).reshape(b, k + 1)
 
         torque, gear = x["torque"], x["gear"]
-        q_taken = self.target_critic(x["obs"][:, :k], torque, gear)  # [B, K]
+        q_taken = self.target_critic(x["obs"][:, :k], torque, gear, x["gear_mask"][:, :k])
         mean_t = tgt.mean.reshape(b, k + 1)[:, :k]
         std_t = tgt.std.reshape(b, k + 1)[:, :k]
         log_pd_t = log_p_gear_tgt.reshape(b, k + 1, 3)[:, :k]
@@ -297,7 +303,7 @@ class Learner:
         terminal, state_valid = x["terminal"], x["state_valid"]
         obs_t = x["obs"][:, :k]
 
-        q_online = self.critic(obs_t, torque, gear)
+        q_online = self.critic(obs_t, torque, gear, x["gear_mask"][:, :k])
         loss_critic = losses.critic_loss(q_online, g_t, valid)
         self.critic_optimizer.zero_grad(set_to_none=True)
         loss_critic.backward()
@@ -335,6 +341,7 @@ class Learner:
             epsilon_std=cfg.epsilon_std,
             epsilon_gear=cfg.epsilon_gear,
             state_mask=psm,
+            gear_state_mask=psm * ((gmask_flat > 0.5).sum(-1) > 1).to(psm.dtype),
         )
         loss_dual = m_out.multiplier_loss + e_out.dual_loss
         self.actor_optimizer.zero_grad(set_to_none=True)

@@ -204,6 +204,7 @@ def m_step(
     epsilon_std: float,
     epsilon_gear: float,
     state_mask: torch.Tensor,
+    gear_state_mask: torch.Tensor | None = None,
 ) -> MStepOutput:
     """Weighted maximum likelihood with decoupled KL constraints (mpo_notes Sec. 2).
 
@@ -226,7 +227,12 @@ def m_step(
       alpha_mean, alpha_std, alpha_gear: scalar multipliers with gradient.
       epsilon_*: KL bounds.
       state_mask: [S] 1 for states entering the loss.
+      gear_state_mask: [S] 1 for states whose gear head has a choice (more than one allowed
+        command); the gear NLL and KL average over these only. Forced-hold states contribute
+        exactly 0 to both, so averaging over all states would loosen the gear bound by the
+        share of forced holds (about 12x at a 1 s decision period). None = ``state_mask``.
     """
+    gsm = state_mask if gear_state_mask is None else gear_state_mask
     u = samples.detach()
     w = torque_weights.detach()
     qd = gear_weights.detach()
@@ -240,13 +246,13 @@ def m_step(
         (w * gaussian_log_prob(u, mu_t, std_online[:, None])).sum(-1), state_mask
     )
     gear_terms = torch.where(qd > 0, qd * log_p_gear_online, torch.zeros_like(qd))
-    nll_gear = -masked_mean(gear_terms.sum(-1), state_mask)
+    nll_gear = -masked_mean(gear_terms.sum(-1), gsm)
 
     kl_mean = masked_mean(
         gaussian_kl_mean(mean_target.detach(), std_target.detach(), mean_online), state_mask
     )
     kl_std = masked_mean(gaussian_kl_std(std_target.detach(), std_online), state_mask)
-    kl_gear = masked_mean(categorical_kl(log_p_gear_target.detach(), log_p_gear_online), state_mask)
+    kl_gear = masked_mean(categorical_kl(log_p_gear_target.detach(), log_p_gear_online), gsm)
 
     policy_loss = (
         nll_mean

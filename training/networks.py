@@ -159,12 +159,17 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Q(s, T_t, u_g): 3x256 ELU MLP on [normalised obs, clip(torque_norm), one-hot gear cmd].
+    """Q(s, m, T_t, u_g): 3x256 ELU MLP on [normalised obs, gear mask, clip(torque_norm),
+    one-hot gear cmd].
 
-    ``forward(obs [..., 4], torque_norm [...], gear_cmd [...] int64) -> q [...]``.
+    ``forward(obs [..., 4], torque_norm [...], gear_cmd [...] int64, gear_mask [..., 3])
+    -> q [...]``. The gear mask is an input because it is part of the state: with a gear
+    decision period, holding in a forced-hold state costs nothing, while holding in a decision
+    state locks the gear for a whole period. Without the mask Q(hold) averages the two (92 % of
+    states are forced holds at a 1 s period), which halves the advantage of a shift.
     :meth:`q_all_gears` scores M torque samples x all 3 gear commands per state without
-    materialising the concatenated input (the first layer is split into its obs, torque and
-    gear columns), which is the E-step's hot path.
+    materialising the concatenated input (the first layer is split into its obs+mask, torque
+    and gear columns), which is the E-step's hot path.
     """
 
     def __init__(
@@ -172,38 +177,66 @@ class Critic(nn.Module):
         obs_mean: np.ndarray | torch.Tensor,
         obs_std: np.ndarray | torch.Tensor,
         hidden_sizes: tuple[int, ...] = (256, 256, 256),
+        value_init: float = 0.0,
     ) -> None:
         super().__init__()
         self.normaliser = ObsNormaliser(obs_mean, obs_std)
-        self.body = _mlp(OBS_DIM + 1 + NUM_GEAR_COMMANDS, tuple(hidden_sizes))
+        self.body = _mlp(OBS_DIM + NUM_GEAR_COMMANDS + 1 + NUM_GEAR_COMMANDS, tuple(hidden_sizes))
         self.out = nn.Linear(hidden_sizes[-1], 1)
         nn.init.xavier_uniform_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        nn.init.constant_(self.out.bias, float(value_init))
+
+    def set_value_offset(self, value: float) -> None:
+        """Set the output bias, e.g. to r_mean / (1 - gamma) of the warm-start data.
+
+        Rewards are all negative and V ~ -5, while a fresh critic outputs ~0: learning that
+        level by bootstrapping takes hundreds of target periods, and until then the critic is
+        short-sighted (it sees a shift's 0.5 s interruption, not the minute that follows).
+        """
+        with torch.no_grad():
+            self.out.bias.fill_(float(value))
+
+    def _state_features(self, obs: torch.Tensor, gear_mask: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.normaliser(obs), gear_mask.to(obs.dtype)], dim=-1)
 
     def forward(
-        self, obs: torch.Tensor, torque_norm: torch.Tensor, gear_cmd: torch.Tensor
+        self,
+        obs: torch.Tensor,
+        torque_norm: torch.Tensor,
+        gear_cmd: torch.Tensor,
+        gear_mask: torch.Tensor,
     ) -> torch.Tensor:
         onehot = nn.functional.one_hot(gear_cmd.long(), NUM_GEAR_COMMANDS).to(obs.dtype)
         x = torch.cat(
-            [self.normaliser(obs), torque_norm.clamp(-1.0, 1.0).unsqueeze(-1), onehot], dim=-1
+            [
+                self._state_features(obs, gear_mask),
+                torque_norm.clamp(-1.0, 1.0).unsqueeze(-1),
+                onehot,
+            ],
+            dim=-1,
         )
         return self.out(self.body(x)).squeeze(-1)
 
     def q_all_gears(
-        self, obs: torch.Tensor, torque_norm: torch.Tensor, chunk_rows: int = 4096
+        self,
+        obs: torch.Tensor,
+        torque_norm: torch.Tensor,
+        gear_mask: torch.Tensor,
+        chunk_rows: int = 4096,
     ) -> torch.Tensor:
-        """Q for every (torque sample, gear command): ``obs [S, 4]``, ``torque_norm [S, M]``
-        -> ``[S, M, 3]``. Equal to calling :meth:`forward` on each pair.
+        """Q for every (torque sample, gear command): ``obs [S, 4]``, ``torque_norm [S, M]``,
+        ``gear_mask [S, 3]`` -> ``[S, M, 3]``. Equal to calling :meth:`forward` on each pair.
 
         Rows are processed in chunks of about ``chunk_rows`` (state, sample, gear) triples so
         the 256-wide activations stay in cache; without autograd the activations are applied in
         place. Both measured ~2.5x faster than one flat pass on this 2-core machine.
         """
         first: nn.Linear = self.body[0]  # type: ignore[assignment]
-        w_obs = first.weight[:, :OBS_DIM]
-        w_u = first.weight[:, OBS_DIM]
-        w_g = first.weight[:, OBS_DIM + 1 :].T  # [3, H]
-        h_obs = self.normaliser(obs) @ w_obs.T + first.bias  # [S, H]
+        n_state = OBS_DIM + NUM_GEAR_COMMANDS
+        w_obs = first.weight[:, :n_state]
+        w_u = first.weight[:, n_state]
+        w_g = first.weight[:, n_state + 1 :].T  # [3, H]
+        h_obs = self._state_features(obs, gear_mask) @ w_obs.T + first.bias  # [S, H]
         u = torque_norm.clamp(-1.0, 1.0)
         s, m = u.shape
         width = first.out_features

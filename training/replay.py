@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SequenceBatch", "SequenceReplay", "Transitions"]
+__all__ = ["SequenceBatch", "SequenceReplay", "Transitions", "concat_batches"]
 
 _OBS_DIM = 4
 _NUM_GEARS = 3
@@ -94,6 +94,16 @@ class SequenceBatch:
     @property
     def window_steps(self) -> int:
         return int(self.reward.shape[1])
+
+
+def concat_batches(*batches: SequenceBatch) -> SequenceBatch:
+    """Windows of several batches (same K) as one batch, in order."""
+    return SequenceBatch(
+        **{
+            f.name: np.concatenate([getattr(b, f.name) for b in batches], axis=0)
+            for f in fields(SequenceBatch)
+        }
+    )
 
 
 _TRANSITION_SPEC: dict[str, tuple[tuple[int, ...], Any]] = {

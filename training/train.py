@@ -96,12 +96,28 @@ class TrainLoopConfig:
     spreads a shift over many steps with p(shift) < 0.5 each and its argmax never shifts
     (docs/training.md); one decision per second makes each decision count. 1 = the paper."""
 
+    bc_shift_weight: float = 1.0
+    """Weight of the down/up classes in the clone's gear cross-entropy, which is taken over
+    states with a choice only (``training.warmstart.behaviour_clone``)."""
+    baseline_share: float = 0.25
+    """Share of every batch's windows drawn from the warm-start baseline data, which is kept in
+    its own buffer for the whole run. 0 = the baseline rows go into the main replay and leave it
+    when it wraps (after ~2,300 updates with the cpu preset: every earlier run collapsed between
+    2,250 and 2,750 updates, as the last well-shifted data left)."""
+    collision_penalty: float = 10.0
+    """Extra negative reward on a step that ends in a collision (terminal). Every eq. (7)
+    reward is negative and V ~ -5, so without it terminating would look ~4.5 better than
+    driving on."""
+    augment: int = 0
+    """Synthetic variants of the training cycle appended to it (``plant_sim.cycle_variants``:
+    micro-trip shuffle, speed and time scaling), seeded by the run's seed."""
+
     def __post_init__(self) -> None:
         for name in ("num_envs", "env_steps_per_update", "gear_decision_steps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 1")
-        for name in ("critic_warmup_updates", "bc_steps", "eval_every_updates"):
+        for name in ("critic_warmup_updates", "bc_steps", "eval_every_updates", "augment"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 0):
                 raise ValueError(f"TrainLoopConfig.{name}={v!r} must be an int >= 0")
@@ -115,12 +131,24 @@ class TrainLoopConfig:
             )
         if not (0.0 < self.bc_std < 1.0):
             raise ValueError(f"TrainLoopConfig.bc_std={self.bc_std!r} must be in (0, 1)")
+        if not 0.0 <= self.baseline_share < 1.0:
+            raise ValueError(
+                f"TrainLoopConfig.baseline_share={self.baseline_share!r} must be in [0, 1)"
+            )
+        for name in ("bc_shift_weight", "collision_penalty"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"TrainLoopConfig.{name}={v!r} must be finite and >= 0")
         if not (self.eval_rmse_max > 0):
             raise ValueError(f"TrainLoopConfig.eval_rmse_max={self.eval_rmse_max!r} must be > 0")
 
 
 LOOP_PRESETS: dict[str, TrainLoopConfig] = {
-    "cpu": TrainLoopConfig(),
+    # 1 s gear decisions, a clone of 6,000 steps, a probe every 500 updates, and 24 env steps
+    # of 8 trucks per update (192 new transitions per update, each replayed ~2.5 times)
+    "cpu": TrainLoopConfig(
+        env_steps_per_update=24, bc_steps=6000, eval_every_updates=500, gear_decision_steps=10
+    ),
     "paper": TrainLoopConfig(env_steps_per_update=8),
 }
 """Loop settings per learner preset (flags override them)."""
@@ -187,6 +215,24 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="EPSILON",
         help="behaviour samples the gear from (1-EPSILON) pi + EPSILON uniform (default 0)",
     )
+    p.add_argument(
+        "--bc-shift-weight", type=float, help="clone's shift-class weight (default 1)"
+    )
+    p.add_argument(
+        "--baseline-share",
+        type=float,
+        metavar="F",
+        help="share of each batch from the kept warm-start baseline data (default 0.25)",
+    )
+    p.add_argument(
+        "--collision-penalty", type=float, help="extra reward penalty on a collision (default 10)"
+    )
+    p.add_argument(
+        "--augment",
+        type=int,
+        metavar="N",
+        help="append N synthetic variants of the training cycle (default 0)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     return p
 
@@ -204,6 +250,10 @@ def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
             "gear_decision_steps",
             "gear_explore",
             "eval_every_updates",
+            "bc_shift_weight",
+            "baseline_share",
+            "collision_penalty",
+            "augment",
         )
         if getattr(args, k) is not None
     }
@@ -294,6 +344,30 @@ def _eval_reward(
     return total / max(steps, 1)
 
 
+def selection_rule(run: dict[str, Any], loop: TrainLoopConfig, eval_cycle: str) -> str:
+    """The checkpoint selection, in words, for the log and the policy file's metadata.
+
+    The rule: the highest :func:`score` among the evaluations on ``eval_cycle`` (by default
+    the training cycle itself, never a held-out one), every ``eval_every_updates`` updates and
+    at each cycle end; the final policy's figures are given beside the pick so a peak can be
+    told from the end of the run.
+    """
+    best, final = run.get("best_eval", {}), run.get("final_eval", {})
+    every = f"every {loop.eval_every_updates} updates and " if loop.eval_every_updates else ""
+    text = (
+        f"best score on {eval_cycle} ({every}at cycle ends; score = MPG gain % if accel RMSE "
+        f"<= {loop.eval_rmse_max} and no collision): picked update {run.get('best_updates', 0)}"
+        f" (gain {best.get('mpg_gain_pct', math.nan):+.2f} %, RMSE "
+        f"{best.get('accel_rmse', math.nan):.3f}, {best.get('shifts', 0)} shifts)"
+    )
+    if final:
+        text += (
+            f"; final update {final['updates']}: gain {final['mpg_gain_pct']:+.2f} %, RMSE "
+            f"{final['accel_rmse']:.3f}, {final['shifts']} shifts"
+        )
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ecoshift train``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -309,6 +383,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     import torch
     from tqdm import tqdm
 
+    from plant_sim.cycle_variants import augmented_mix
     from plant_sim.cycles import load_cycle
     from plant_sim.env import VecPlantEnv
     from plant_sim.params import PlantParams
@@ -320,7 +395,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     from training.export import PolicyMetadata, Provenance, _git_commit, export_policy
     from training.learner import Learner
     from training.networks import obs_stats_from_samples
-    from training.replay import SequenceReplay, Transitions
+    from training.replay import SequenceReplay, Transitions, concat_batches
     from training.warmstart import behaviour_clone, collect_baseline, next_state
 
     t_start = time.perf_counter()
@@ -343,7 +418,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     torch.manual_seed(args.seed)
 
     params = PlantParams()
-    train_cycle = load_cycle(args.cycle)
+    train_cycle = augmented_mix(load_cycle(args.cycle), loop.augment, args.seed)
     eval_cycle = load_cycle(args.eval_cycle or args.cycle)
     env = VecPlantEnv(
         loop.num_envs,
@@ -362,6 +437,31 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     replay = SequenceReplay(
         loop.num_envs, preset.replay.capacity_transitions, lcfg.retrace_steps, seed=args.seed
     )
+    seed_steps = steps_per_cycle if loop.baseline_seed_steps < 0 else loop.baseline_seed_steps
+    # The warm-start baseline data in its own buffer, sampled at a fixed share of every batch
+    # for the whole run (None: it goes into the main replay and leaves it when that wraps).
+    base_replay = (
+        SequenceReplay(
+            loop.num_envs,
+            max(1, seed_steps) * loop.num_envs,
+            lcfg.retrace_steps,
+            seed=args.seed + 104_729,
+        )
+        if loop.baseline_share > 0 and seed_steps > 0
+        else None
+    )
+    n_base_windows = (
+        0 if base_replay is None else round(loop.baseline_share * lcfg.sequences_per_batch)
+    )
+
+    def sample_batch() -> Any:
+        if n_base_windows == 0:
+            return replay.sample(lcfg.sequences_per_batch)
+        return concat_batches(
+            replay.sample(lcfg.sequences_per_batch - n_base_windows),
+            base_replay.sample(n_base_windows),
+        )
+
     command = shlex.join(["ecoshift", "train", *argv])
 
     if args.resume:
@@ -387,6 +487,8 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         learner = Learner.from_state_dict(payload["learner"], num_threads=args.threads)
         if not restore_replay(payload, replay):
             raise ValueError(f"--resume: {last_path} holds no replay")
+        if base_replay is not None and not restore_replay(payload, base_replay, "baseline_replay"):
+            raise ValueError(f"--resume: {last_path} holds no baseline replay")
         kept = truncate_rows(csv_path, int(run["training_cycles"]))
         log(
             f"resumed {last_path}: cycle {run['training_cycles']}, "
@@ -398,10 +500,14 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         baseline_eval = run_policy(
             make_policy("baseline", params), eval_cycle, params, record_trace=False
         ).metrics
-        seed_steps = steps_per_cycle if loop.baseline_seed_steps < 0 else loop.baseline_seed_steps
         if seed_steps > 0:
             data = collect_baseline(
-                env, seed_steps, torque_scale, replay=replay, seed=args.seed + 7919
+                env,
+                seed_steps,
+                torque_scale,
+                replay=replay if base_replay is None else base_replay,
+                seed=args.seed + 7919,
+                collision_penalty=loop.collision_penalty,
             )
             obs_mean, obs_std = obs_stats_from_samples(data.obs)
         else:
@@ -412,13 +518,22 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             obs_std = np.array([8.0, 1.0, 1.0, 3.0])
         learner = Learner(lcfg, obs_mean, obs_std, seed=args.seed, num_threads=args.threads)
         bc = {}
+        if data is not None:
+            # the critic starts at the baseline's discounted return, not at 0 (docs/training.md)
+            learner.set_value_offset(data.reward_mean / (1.0 - lcfg.discount))
         if data is not None and loop.bc_steps > 0:
             bc = behaviour_clone(
-                learner.actor, data, loop.bc_steps, std_target=loop.bc_std, seed=args.seed
+                learner.actor,
+                data,
+                loop.bc_steps,
+                std_target=loop.bc_std,
+                seed=args.seed,
+                shift_weight=loop.bc_shift_weight,
             )
             learner.target_actor.load_state_dict(learner.actor.state_dict())
         log(
-            f"warm start: {replay.transitions_added} baseline transitions, "
+            f"warm start: {(base_replay or replay).transitions_added} baseline transitions"
+            f"{'' if base_replay is None else f' (kept, {n_base_windows} windows per batch)'}, "
             f"baseline reward/step {data.reward_mean if data else float('nan'):.4f}, "
             + ", ".join(f"{k} {v:.4g}" for k, v in bc.items())
         )
@@ -478,6 +593,13 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         if not probe:
             run["training_cycles"] = int(cycle_idx)
             run["env_steps"] = int(env_steps)
+            run["final_eval"] = {
+                "updates": learner.num_updates,
+                "mpg_gain_pct": float(gain),
+                "accel_rmse": float(m.accel_rmse),
+                "shifts": int(m.shifts),
+                "score": s,
+            }
         run["wall_time_s"] = elapsed()
         if is_best:
             run["best_cycle"] = cycle_idx
@@ -526,7 +648,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         if is_best:
             save_checkpoint(best_path, learner, None, run)
         if not probe:
-            save_checkpoint(last_path, learner, replay, run)
+            save_checkpoint(last_path, learner, replay, run, baseline_replay=base_replay)
         log(
             f"{'probe' if probe else 'cycle'} {cycle_idx:g}: eval MPG {m.mpg:.3f} "
             f"({gain:+.2f} %), RMSE {m.accel_rmse:.3f}, "
@@ -569,6 +691,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             act = learner.act(obs, mask, deterministic=False, gear_explore=loop.gear_explore)
             torque_nm = np.clip(act.torque_norm, -1.0, 1.0).astype(np.float64) * torque_scale
             obs2, reward, term, trunc, info2 = env.step((torque_nm, act.gear_cmd - 1))
+            reward = reward - loop.collision_penalty * term  # terminal = collision
             done = term | trunc
             next_obs, next_mask = next_state(obs2, info2["gear_mask"], done, info2)
             replay.add(
@@ -601,7 +724,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                 frozen = learner.num_updates < loop.critic_warmup_updates
                 _set_lr(learner.actor_optimizer, 0.0 if frozen else lcfg.actor_lr)
                 _set_lr(learner.dual_optimizer, 0.0 if frozen else lcfg.dual_lr)
-                last_metrics = learner.update(replay.sample(lcfg.sequences_per_batch))
+                last_metrics = learner.update(sample_batch())
                 if not all(math.isfinite(v) for v in last_metrics.values()):
                     bad = {k: v for k, v in last_metrics.items() if not math.isfinite(v)}
                     raise RuntimeError(f"update {learner.num_updates}: non-finite metrics {bad}")
@@ -626,9 +749,11 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         evaluate_and_record(cycle_idx, stats)
     bar.close()
 
+    run["selection"] = selection_rule(run, loop, eval_cycle.name)
+    save_checkpoint(last_path, learner, replay, run, baseline_replay=base_replay)
     log(
         f"done: {run['training_cycles']} cycles, {learner.num_updates} updates, "
-        f"{run['wall_time_s']:.0f} s; best cycle {run['best_cycle']} score {run['best_score']}"
+        f"{run['wall_time_s']:.0f} s; {run['selection']}"
     )
     if args.export is not None:
         best = load_checkpoint(best_path)
@@ -654,6 +779,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                 learner_updates=int(best_learner.num_updates),
                 export_command=command,
                 export_git_commit=_git_commit(),
+                selection=str(run["selection"]),
             ),
         )
         rep = export_policy(best_learner.actor, args.export, meta)

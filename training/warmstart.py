@@ -97,12 +97,14 @@ def collect_baseline(
     replay: SequenceReplay | None = None,
     seed: int = 0,
     end_truncated: bool = True,
+    collision_penalty: float = 0.0,
 ) -> BaselineData:
     """Drive ``env`` with the baseline for ``steps`` steps from ``env.reset(seed=seed)``.
 
     Every transition goes into ``replay`` (if given) as off-policy data (see the module
     docstring). ``end_truncated`` flags the last step truncated for every row, so the replay's
-    episodes are closed before the learner's own data follows.
+    episodes are closed before the learner's own data follows. ``collision_penalty`` is
+    subtracted from the reward of a step that ends in a collision (the env's terminal).
     """
     policy = BaselineController(spec=env.params.vehicle)
     n = env.num_envs
@@ -116,6 +118,7 @@ def collect_baseline(
         torque_norm = np.clip(np.asarray(torque_nm, np.float64) / torque_scale_nm, -1.0, 1.0)
         gear_idx = np.asarray(gear, np.int64) + 1
         obs2, reward, term, trunc, info2 = env.step((torque_norm * torque_scale_nm, gear))
+        reward = reward - collision_penalty * term  # terminal = collision
         reward_sum += float(reward.sum())
         done = term | trunc
         next_obs, next_mask = next_state(obs2, info2["gear_mask"], done, info2)
@@ -160,7 +163,7 @@ def behaviour_clone(
     lr: float = 1e-3,
     batch_size: int = 1024,
     torque_unit: float = 0.003,
-    shift_weight: float = 30.0,
+    shift_weight: float = 1.0,
     seed: int = 0,
 ) -> dict[str, float]:
     """Fit ``actor`` to the baseline's actions in place; returns the final fit figures.
@@ -170,10 +173,12 @@ def behaviour_clone(
 
     * ``torque_unit`` (normalised torque; 0.003 ~ 160 N·m at the wheel ~ 0.02 m/s² on this
       truck) scales the torque error so that small tracking errors still carry gradient.
-    * ``shift_weight`` weighs the down/up classes in the cross-entropy. The baseline shifts in
-      ~1.5 % of steps; unweighted, the clone learns "always hold" (98.5 % accuracy) and then
-      drives in too low a gear: measured on ftp_hudds, weight 1 gave 30 shifts and -12 % MPG,
-      10 gave 83 shifts, 30 gave 318 shifts and -1.6 % MPG against the baseline's 445 shifts.
+    * The gear cross-entropy is taken **only over states with a choice** (more than one allowed
+      command). With a gear decision period of k steps, forced-hold states are (k-1)/k of the
+      data; averaging over them and then re-weighting the shift classes (30x, tuned for k = 1)
+      made the clone shift in ~66 % of decision states (816 shifts per ftp_hudds pass against
+      the baseline's 445; reward/step -0.059 vs -0.037). Over choice states only, the classes
+      are already balanced enough: ``shift_weight`` (default 1, no re-weighting) stays available.
     """
     if steps <= 0:
         return {"bc/torque_rmse": float("nan"), "bc/gear_accuracy": float("nan")}
@@ -183,6 +188,7 @@ def behaviour_clone(
     tq = torch.as_tensor(data.torque_norm)
     gear = torch.as_tensor(data.gear_cmd)
     n = obs.shape[0]
+    choice = (mask > 0.5).sum(-1) > 1  # states where the gear head has a decision to make
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     class_weight = torch.tensor([shift_weight, 1.0, shift_weight])
@@ -190,7 +196,11 @@ def behaviour_clone(
         idx = torch.randint(0, n, (min(batch_size, n),), generator=gen)
         out = actor(obs[idx], mask[idx])
         loss_t = (((out.mean - tq[idx]) / torque_unit) ** 2).mean()
-        loss_g = torch.nn.functional.cross_entropy(out.gear_logits, gear[idx], weight=class_weight)
+        ce = torch.nn.functional.cross_entropy(
+            out.gear_logits, gear[idx], weight=class_weight, reduction="none"
+        )
+        w_ce = class_weight[gear[idx]] * choice[idx]
+        loss_g = (ce * choice[idx]).sum() / w_ce.sum().clamp_min(1.0)
         loss_s = (((out.std - std_target) / std_target) ** 2).mean()
         loss = loss_t + loss_g + loss_s
         opt.zero_grad(set_to_none=True)
@@ -203,4 +213,14 @@ def behaviour_clone(
         rmse = float(((out.mean - tq[sl]) ** 2).mean().sqrt())
         acc = float((out.gear_logits.argmax(-1) == gear[sl]).float().mean())
         std = float(out.std.mean())
-    return {"bc/torque_rmse": rmse, "bc/gear_accuracy": acc, "bc/std_mean": std}
+        ch = choice[sl]
+        p_shift = 1.0 - torch.softmax(out.gear_logits, -1)[:, 1]
+        shift_rate = float(p_shift[ch].mean()) if bool(ch.any()) else float("nan")
+        base_rate = float((gear[sl][ch] != 1).float().mean()) if bool(ch.any()) else float("nan")
+    return {
+        "bc/torque_rmse": rmse,
+        "bc/gear_accuracy": acc,
+        "bc/std_mean": std,
+        "bc/p_shift_choice": shift_rate,
+        "bc/baseline_shift_choice": base_rate,
+    }

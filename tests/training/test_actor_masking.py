@@ -131,14 +131,36 @@ def test_critic_all_gears_equals_pairwise_forward():
     critic = Critic(OBS_MEAN, OBS_STD, hidden_sizes=(32, 32, 32))
     obs = torch.from_numpy(_obs(37))
     u = torch.randn(37, 11) * 1.5  # includes values outside [-1, 1]: clipped inside
-    fast = critic.q_all_gears(obs, u, chunk_rows=100)  # several chunks
+    gmask = (torch.rand(37, 3) > 0.5).float()
+    gmask[:, 1] = 1.0
+    fast = critic.q_all_gears(obs, u, gmask, chunk_rows=100)  # several chunks
     for d in range(3):
         ref = critic(
-            obs[:, None, :].expand(37, 11, 4), u, torch.full((37, 11), d, dtype=torch.int64)
+            obs[:, None, :].expand(37, 11, 4),
+            u,
+            torch.full((37, 11), d, dtype=torch.int64),
+            gmask[:, None, :].expand(37, 11, 3),
         )
         torch.testing.assert_close(fast[..., d], ref, atol=1e-5, rtol=1e-5)
     with torch.no_grad():  # in-place activations path
-        torch.testing.assert_close(critic.q_all_gears(obs, u), fast, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(critic.q_all_gears(obs, u, gmask), fast, atol=1e-5, rtol=1e-5)
+
+
+def test_critic_sees_the_gear_mask_and_starts_at_its_value_offset():
+    """The decision phase is part of the critic's state, and its output starts at the offset."""
+    torch.manual_seed(0)
+    critic = Critic(OBS_MEAN, OBS_STD, hidden_sizes=(32, 32, 32), value_init=-4.5)
+    obs = torch.from_numpy(_obs(64))
+    u = torch.zeros(64)
+    g = torch.ones(64, dtype=torch.int64)
+    hold_only = torch.tensor([[0.0, 1.0, 0.0]]).expand(64, 3)
+    choice = torch.ones(64, 3)
+    with torch.no_grad():
+        q_hold_only = critic(obs, u, g, hold_only)
+        q_choice = critic(obs, u, g, choice)
+        critic.out.weight.zero_()
+        assert torch.allclose(critic(obs, u, g, choice), torch.full((64,), -4.5))
+    assert (q_hold_only - q_choice).abs().max() > 1e-3
 
 
 def test_obs_stats_from_samples_floors_std_and_names_bad_rows():

@@ -33,9 +33,12 @@ def test_paper_preset_is_table_1():
 
 def test_cpu_preset_keeps_the_algorithm_and_shrinks_the_batch():
     paper, cpu = get_preset("paper").learner, get_preset("cpu").learner
-    for name in ("epsilon_eta", "epsilon_mean", "epsilon_std", "epsilon_gear", "alpha_init",
+    for name in ("epsilon_std", "alpha_init",
                  "retrace_steps", "discount", "retrace_lambda", "hidden_sizes"):  # fmt: skip
         assert getattr(cpu, name) == getattr(paper, name), name
+    # the KL bounds are tightened (docs/training.md): the torque mean 10x more than the gear
+    assert cpu.epsilon_eta < paper.epsilon_eta and cpu.epsilon_gear < paper.epsilon_gear
+    assert cpu.epsilon_mean < cpu.epsilon_gear
     assert cpu.states_per_batch < paper.states_per_batch
     assert "windows" in cpu.batch_layout()
 
