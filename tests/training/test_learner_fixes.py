@@ -26,7 +26,12 @@ def _decision_period_data(n: int = 6000, period: int = 10, shift_rate: float = 0
     states, and the baseline shifts in ``shift_rate`` of those."""
     rng = np.random.default_rng(seed)
     obs = np.column_stack(
-        [rng.uniform(0, 25, n), rng.normal(0, 0.5, n), rng.normal(0, 0.5, n), rng.integers(1, 11, n)]
+        [
+            rng.uniform(0, 25, n),
+            rng.normal(0, 0.5, n),
+            rng.normal(0, 0.5, n),
+            rng.integers(1, 11, n),
+        ]
     ).astype(np.float32)
     decision = (np.arange(n) % period) == 0
     mask = np.tile(np.array([0.0, 1.0, 0.0], np.float32), (n, 1))
@@ -135,7 +140,7 @@ def test_micro_trips_cut_at_stops_and_cover_the_trace():
     trips = micro_trips(cyc)
     assert len(trips) > 5
     assert sum(len(v) for _, v in trips) == len(cyc.speed_mps) + len(trips) - 1  # shared stops
-    for t, v in trips:
+    for t, _v in trips:
         assert t[0] == 0.0 and np.all(np.diff(t) > 0)
 
 
