@@ -18,6 +18,7 @@ from controller import supervisor as sv
 from controller.pipeline import ControlPipeline, Readings
 from plant_sim.cycles import Cycle, load_cycle
 from plant_sim.metrics import RunMetrics
+from plant_sim.schedule import EC1_PERIOD_S, EEC3_PERIOD_S, Schedule
 from plant_sim.vehicle import ActuatorCommand, GearRequest, PlantOutputs, SingleVehiclePlant
 
 REFERENCE_TORQUE_NM = 1200.0
@@ -91,17 +92,16 @@ class CodecLink:
 
     Each period the plant's outputs become the sensor burst of ``docs/closed_loop.md`` (the
     node's own :class:`plant_sim.frames.SensorEncoder`, EEC3 every 250 ms and EC1 every 5 s of
-    sim time, as ``plant_sim.can_node`` sends them), the controller decodes them with its own
-    :class:`controller.run.BusInputs`, and its command frames (``controller.run.CommandEncoder``)
-    are decoded and applied as the node applies them. So a policy sees exactly the quantised
-    values it sees on the bus.
+    sim time, on the node's own schedule, :mod:`plant_sim.schedule`), the controller decodes
+    them with its own :class:`controller.run.BusInputs`, and its command frames
+    (``controller.run.CommandEncoder``) are decoded and applied as the node applies them. So a
+    policy sees exactly the quantised values it sees on the bus.
     """
 
     def __init__(self, eco_at_s: float = ECO_ENABLE_AT_S):
         from controller.codec import Codec
         from controller.engine_map import load_engine_map
         from controller.run import BusInputs, CommandEncoder
-        from plant_sim.can_node import EC1_PERIOD_S, EEC3_PERIOD_S, _Schedule
         from plant_sim.frames import SensorEncoder
 
         self.codec = Codec.load()
@@ -110,8 +110,8 @@ class CodecLink:
         self.inputs = BusInputs(self.codec)
         self.commands = CommandEncoder(self.plant_codec, 0)
         self.eco_at_s = eco_at_s
-        self._eec3 = _Schedule(EEC3_PERIOD_S)
-        self._ec1 = _Schedule(EC1_PERIOD_S)
+        self._eec3 = Schedule(EEC3_PERIOD_S)
+        self._ec1 = Schedule(EC1_PERIOD_S)
         self.friction_nm = 0.0
         self._friction_pct = 0
 
