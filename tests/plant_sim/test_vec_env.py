@@ -9,8 +9,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 from plant_sim.cycles import Cycle
-from plant_sim.env import ActionError, VecPlantEnv
-from plant_sim.gym_env import TruckEnv
+from plant_sim.env import OBS_HIGH, OBS_LOW, ActionError, VecPlantEnv
+from plant_sim.gym_env import BoxActionTruckEnv, TruckEnv
 from plant_sim.params import PlantParams
 
 HOLD = np.zeros(1, np.int64)
@@ -158,11 +158,46 @@ def test_parallel_kernel_is_bit_identical_to_the_serial_one():
     assert obs[0].shape == (64, 4)
 
 
-def test_gymnasium_env_checker_passes():
+def test_gymnasium_env_checker_passes_with_warnings_as_errors():
+    # the torque action is normalised to [-1, 1]: the checker has nothing to advise
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the checker's advice on normalised Box bounds
+        warnings.simplefilter("error")
         check_env(TruckEnv("artemis_urban", randomize_lead=True), skip_render_check=True)
         check_env(TruckEnv(short_cycle()), skip_render_check=True)
+        # the wrapper: every check passes; only the checker's note that it is a wrapper
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
+        check_env(BoxActionTruckEnv(TruckEnv(short_cycle())), skip_render_check=True)
+
+
+def test_gymnasium_torque_action_is_a_fraction_of_the_metadata_scale():
+    env = TruckEnv(short_cycle())
+    scale = env.metadata["wheel_torque_scale_nm"]
+    assert scale == env.vec_env.wheel_torque_max_nm > 50_000
+    box = env.action_space["wheel_torque"]
+    assert box.low.tolist() == [-1.0] and box.high.tolist() == [1.0]
+    # the same wheel torque in N·m through the batched env gives the same trajectory
+    vec = VecPlantEnv(1, short_cycle(), autoreset=False)
+    env.reset(seed=3)
+    vec.reset(seed=3)
+    for frac in (0.05, 0.02, -0.01, 0.0):
+        obs, r, *_ = env.step({"wheel_torque": np.array([frac], np.float32), "gear_cmd": 0})
+        vobs, vr, *_ = vec.step((np.array([np.float32(frac) * scale]), HOLD))
+        np.testing.assert_allclose(obs, np.clip(vobs[0], OBS_LOW, OBS_HIGH), 1e-6)
+        assert r == pytest.approx(float(vr[0]))
+    with pytest.raises(ActionError, match="wheel_torque"):
+        env.step({"wheel_torque_nm": np.array([2000.0]), "gear_cmd": 0})
+
+
+def test_box_action_wrapper_maps_thirds_to_gear_commands():
+    env = BoxActionTruckEnv(TruckEnv(short_cycle()))
+    assert env.action([0.5, -0.9])["gear_cmd"] == -1
+    assert env.action([0.5, 0.0])["gear_cmd"] == 0
+    assert env.action([0.5, 0.34])["gear_cmd"] == 1
+    np.testing.assert_array_equal(env.action([0.5, 0.0])["wheel_torque"], [0.5])
+    with pytest.raises(ActionError, match="not finite"):
+        env.action([0.5, float("nan")])
+    with pytest.raises(ActionError, match="shape"):
+        env.action([0.5])
 
 
 def test_gymnasium_env_runs_an_episode_to_truncation():
@@ -172,7 +207,10 @@ def test_gymnasium_env_runs_an_episode_to_truncation():
     assert info["action_mask"].tolist() == [0, 1, 0]
     for _ in range(30):
         obs, r, term, trunc, info = env.step(
-            {"wheel_torque_nm": np.array([2000.0], np.float32), "gear_cmd": 0}
+            {
+                "wheel_torque": np.array([2000.0 / env.wheel_torque_scale_nm], np.float32),
+                "gear_cmd": 0,
+            }
         )
         assert env.observation_space.contains(obs) and isinstance(r, float)
     assert trunc and not term and info["episode"]["length"] == 30
