@@ -1,4 +1,4 @@
-"""Training throughput: env steps/s, learner updates/s, and the wall time to reach +10 % MPG.
+"""Training throughput: env steps/s, learner updates/s, and the wall time to reach the RL A target.
 
     python bench/train_bench.py [--runs runs/rl_a runs/rl_b] [--num-envs 8] [--steps 2000]
                                 [--updates 20] [--threads 1] [--preset cpu]
@@ -14,9 +14,11 @@ Measured in this run, on this machine:
   baseline-driven transitions (the warm start of ``ecoshift train``), with ``--threads``
   torch threads, and the implied time per ftp_hudds training cycle at the loop's
   ``env_steps_per_update``.
-* **time to +10 % MPG** for each run directory given with ``--runs``: the wall time of the first
-  ``curves.csv`` row whose evaluation gains >= 10 % over the baseline with accel RMSE <= 0.40 and
-  no collision, or, if none did, the best admissible gain and when it was reached.
+* **time to target** for each run directory given with ``--runs``: the wall time of the first
+  ``curves.csv`` row (ftp_hudds evaluations) that meets issue 11's RL A target — MPG gain >= the
+  DP oracle's +1.03 %, accel RMSE <= the baseline's 0.227, shifts <= the baseline's 445, no
+  collision (``--target-pct/--rmse-max/--shifts-max``) — or, if none did, the best admissible
+  gain and when it was reached.
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def bench_updates(learner: Learner, replay: SequenceReplay, updates: int, preset
     print(f"[learner] preset {preset}: {cfg.batch_layout()}, {torch.get_num_threads()} thread(s)")
     print(f"  update: {med * 1e3:.1f} ms median over {updates} -> {1 / med:.2f} updates/s")
     if loop is not None:
-        per_cycle = 29_350 // loop.env_steps_per_update
+        per_cycle = 29_350 // loop.env_steps_per_update  # one pass of ftp_hudds
         print(
             f"  one ftp_hudds training cycle = {per_cycle} updates (1 per "
             f"{loop.env_steps_per_update} env steps) ~ {per_cycle * med / 60:.1f} min "
@@ -113,18 +115,26 @@ def bench_updates(learner: Learner, replay: SequenceReplay, updates: int, preset
         )
 
 
-def time_to_target(run_dir: Path, target_pct: float = 10.0, rmse_max: float = 0.40) -> None:
+def time_to_target(
+    run_dir: Path, target_pct: float = 1.03, rmse_max: float = 0.227, shifts_max: int = 445
+) -> None:
     csv = run_dir / "curves.csv"
     if not csv.is_file():
-        print(f"[time to +{target_pct:.0f} %] {run_dir}: no curves.csv")
+        print(f"[time to +{target_pct:.2f} %] {run_dir}: no curves.csv")
         return
     rows = read_rows(csv)
-    ok = [r for r in rows if r["eval_accel_rmse"] <= rmse_max and r["eval_collisions"] == 0]
+    ok = [
+        r
+        for r in rows
+        if r["eval_accel_rmse"] <= rmse_max
+        and r["eval_collisions"] == 0
+        and r["eval_shifts"] <= shifts_max
+    ]
     hit = [r for r in ok if r["eval_mpg_gain_pct"] >= target_pct]
     if hit:
         r = hit[0]
         print(
-            f"[time to +{target_pct:.0f} %] {run_dir}: reached at cycle {r['cycle']:.0f}, "
+            f"[time to +{target_pct:.2f} %] {run_dir}: reached at cycle {r['cycle']:.2f}, "
             f"{r['wall_time_s'] / 60:.1f} min, {r['learner_updates']:.0f} updates "
             f"({r['eval_mpg_gain_pct']:+.2f} %, RMSE {r['eval_accel_rmse']:.3f})"
         )
@@ -132,12 +142,12 @@ def time_to_target(run_dir: Path, target_pct: float = 10.0, rmse_max: float = 0.
     best = max(ok, key=lambda r: r["eval_mpg_gain_pct"], default=None)
     last = rows[-1] if rows else None
     if best is None or last is None:
-        print(f"[time to +{target_pct:.0f} %] {run_dir}: no admissible evaluation")
+        print(f"[time to +{target_pct:.2f} %] {run_dir}: no admissible evaluation")
         return
     print(
-        f"[time to +{target_pct:.0f} %] {run_dir}: NOT reached in {last['wall_time_s'] / 60:.1f} "
-        f"min / {last['cycle']:.0f} cycles; best admissible {best['eval_mpg_gain_pct']:+.2f} % at "
-        f"cycle {best['cycle']:.0f} ({best['wall_time_s'] / 60:.1f} min)"
+        f"[time to +{target_pct:.2f} %] {run_dir}: NOT reached in {last['wall_time_s'] / 60:.1f} "
+        f"min / {last['cycle']:.2f} cycles; best admissible {best['eval_mpg_gain_pct']:+.2f} % at "
+        f"cycle {best['cycle']:.2f} ({best['wall_time_s'] / 60:.1f} min)"
     )
 
 
@@ -149,6 +159,9 @@ def main() -> int:
     p.add_argument("--updates", type=int, default=20)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--preset", default="cpu")
+    p.add_argument("--target-pct", type=float, default=1.03, help="MPG gain target (DP oracle)")
+    p.add_argument("--rmse-max", type=float, default=0.227, help="accel RMSE bound (baseline's)")
+    p.add_argument("--shifts-max", type=int, default=445, help="shift bound (baseline's)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     preset = get_preset(args.preset)
@@ -163,7 +176,7 @@ def main() -> int:
     bench_env(args.num_envs, args.steps, learner, replay)
     bench_updates(learner, replay, args.updates, args.preset)
     for run in args.runs:
-        time_to_target(run)
+        time_to_target(run, args.target_pct, args.rmse_max, args.shifts_max)
     if not math.isfinite(data.reward_mean):
         return 1
     return 0

@@ -84,9 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--bc-shift-weight",
         type=float,
-        default=30.0,
-        help="weight of the shift classes in the clone's gear loss (default 30, sized for the "
-        "baseline's 1.5 %% shift rate; logs of an exploring policy shift more often)",
+        default=1.0,
+        help="weight of the shift classes in the clone's gear loss, which is taken over "
+        "states with a gear choice only (default 1)",
     )
     p.add_argument(
         "--missing-mu",
@@ -311,6 +311,9 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
     else:
         obs_mean, obs_std = obs_stats_from_samples(all_obs)
         learner = Learner(lcfg, obs_mean, obs_std, seed=args.seed, num_threads=args.threads)
+        # the critic starts at the logged policy's discounted return (docs/training.md)
+        all_r = np.concatenate([s.transitions.reward for s in segs])
+        learner.set_value_offset(float(all_r.mean()) / (1.0 - lcfg.discount))
         bc = {}
         if args.bc_steps > 0:
             stds = np.concatenate([s.torque_std for s in segs])
