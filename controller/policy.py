@@ -54,6 +54,55 @@ class PolicyError(RuntimeError):
     """The policy file was refused; the message names the file and the check that failed."""
 
 
+SHIPPED_POLICIES = ("rl_a", "rl_b", "rl_offline")
+"""Policy files that ship with ecoshift (``policies/`` in the repository)."""
+
+
+def shipped_policy_dir() -> Path:
+    """Where the shipped policy files are, wherever the command runs.
+
+    A source checkout has them in ``policies/`` beside the packages; an installed wheel carries
+    them as package data of ``controller`` (``controller/policies``, a symlink to
+    ``../policies`` in the repository, listed in pyproject.toml's package-data)."""
+    here = Path(__file__).resolve().parent
+    for d in (here.parent / "policies", here / "policies"):
+        if (d / f"{SHIPPED_POLICIES[0]}.onnx").is_file():
+            return d
+    return here.parent / "policies"
+
+
+def resolve_policy_path(spec: str | Path) -> Path:
+    """The one rule demo, evaluate, report, controller and collect use to find a policy file.
+
+    A path that exists is used as given. Otherwise a shipped policy named as ``rl_a``,
+    ``rl_a.onnx`` or ``policies/rl_a.onnx`` is found in :func:`shipped_policy_dir`, so the
+    paths the docs give work from any directory. Anything else comes back unchanged, and
+    loading it then says that it does not exist."""
+    path = Path(spec)
+    if path.exists():
+        return path
+    parts = path.parts
+    name = path.name[: -len(".onnx")] if path.suffix == ".onnx" else path.name
+    if name in SHIPPED_POLICIES and (
+        len(parts) == 1 or (len(parts) == 2 and parts[0] == "policies")
+    ):
+        shipped = shipped_policy_dir() / f"{name}.onnx"
+        if shipped.is_file():
+            return shipped
+    return path
+
+
+def check_policy_file(spec: str | Path) -> Path:
+    """Resolve ``spec`` and load it once (every check of :class:`OnnxPolicy`); returns the path.
+
+    Commands call this before they start any work, so an unusable file (missing, truncated,
+    garbage, no manifest) is one line and exit code 2, never a run scored as if it had worked.
+    Raises :class:`PolicyError`."""
+    path = resolve_policy_path(spec)
+    OnnxPolicy(path)
+    return path
+
+
 def manifest_path(policy_path: Path) -> Path:
     return policy_path.with_name(policy_path.stem + ".manifest.json")
 

@@ -15,8 +15,10 @@ Between cycles the last command is repeated at the DBC rates (TSC1 10 ms with a 
 XBR 20 ms, TC1 50 ms), as a real engine and gearbox expect; in lockstep the plant applies what
 it received before our EcoStatus.
 
-Exit codes: 0 after the plant goes quiet (or ``--max-cycles``), 3 on bus loss or repeated send
-failures (after a hand-back attempt, with logs flushed and the summary written), 2 on usage errors.
+Exit codes: 0 after the plant goes quiet (or ``--max-cycles``), 1 when ``--idle-exit S`` passes
+without any frame since start-up, 3 on bus loss or repeated send failures (after a hand-back
+attempt, with logs flushed and the summary written), 2 on usage errors and on a refused policy
+file (unless ``--passive-on-refusal``: then the process runs, PASSIVE, as a vehicle's fail-safe).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from controller import supervisor as sv
 from controller.bus import BusError, add_bus_arguments, open_bus
 from controller.codec import Codec
 from controller.pipeline import BaselinePolicy, ControlPipeline, Readings, paper_limits
-from controller.policy import OnnxPolicy, PolicyError
+from controller.policy import OnnxPolicy, PolicyError, resolve_policy_path
 from controller.tp import BamReassembler
 
 TRIGGER = "CCVS1"
@@ -391,9 +393,19 @@ class Controller:
             "watchdog_handbacks": self.handbacks_on_watchdog,
         }
 
-    def loop(self, max_cycles: int | None, idle_exit_s: float, repeat: bool = True) -> int:
-        """Run until the plant goes quiet, ``max_cycles``, or a bus failure. Returns exit code."""
+    def loop(
+        self,
+        max_cycles: int | None,
+        idle_exit_s: float,
+        repeat: bool = True,
+        idle_from_start: bool = False,
+    ) -> int:
+        """Run until the plant goes quiet, ``max_cycles``, or a bus failure. Returns exit code.
+
+        ``idle_from_start``: the idle time also counts from start-up, so a controller that never
+        hears a plant exits (code 1) instead of waiting for ever."""
         tick = 0.010
+        self.last_frame_wall = time.monotonic()
         next_repeat = time.monotonic() + tick
         n_repeat = 0
         while True:
@@ -441,20 +453,23 @@ class Controller:
                 elif self.last_trigger_wall is None and n_repeat % 10 == 0:
                     # not started: announce ourselves (passive) so a lockstep plant waits for us
                     self._send([self.enc.status(self.command, self.pipeline.model_verified)])
-                if (
-                    self.last_trigger_wall is not None
-                    and now_wall - self.last_frame_wall > idle_exit_s
-                ):
-                    return 0
+                if now_wall - self.last_frame_wall > idle_exit_s:
+                    if self.last_trigger_wall is not None:
+                        return 0
+                    if idle_from_start:
+                        return 0 if self.inputs.frames else 1
 
 
 def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
-    """The pipeline for ``--policy``; a refused policy file leaves the controller passive."""
+    """The pipeline for ``--policy``; a refused policy file gives a passive pipeline and the
+    reason (``main`` exits on it unless ``--passive-on-refusal``)."""
     limits = paper_limits() if args.limits == "paper" else sv.Limits()
     if args.policy == "baseline":
         return ControlPipeline(BaselinePolicy(), limits=limits), 0, None
     try:
-        pol = OnnxPolicy(args.policy, explore=args.explore, seed=args.seed)
+        pol = OnnxPolicy(
+            resolve_policy_path(args.policy), explore=args.explore, seed=args.seed
+        )
     except PolicyError as exc:
         return ControlPipeline(BaselinePolicy(), limits=limits, model_verified=False), 0, str(exc)
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
@@ -478,7 +493,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--max-cycles", type=int, default=None, help="stop after N control cycles")
     p.add_argument(
-        "--idle-exit", type=float, default=3.0, help="exit after S s without frames (plant done)"
+        "--idle-exit",
+        type=float,
+        default=None,
+        metavar="S",
+        help="exit after S s without frames, counted from start-up too (exit 1 if no frame "
+        "ever came); default: 3 s after the plant goes quiet, waiting for it indefinitely",
+    )
+    p.add_argument(
+        "--passive-on-refusal",
+        action="store_true",
+        help="if the policy file is refused, run PASSIVE (hand-back, no commands) instead of "
+        "exiting with code 2: the fail-safe mode for a vehicle (docs/safety.md)",
     )
     p.add_argument(
         "--limits",
@@ -491,10 +517,16 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--no-repeat", action="store_true", help="do not repeat commands between cycles")
     args = p.parse_args(argv)
+    if args.idle_exit is not None and not args.idle_exit > 0:
+        p.error(f"--idle-exit {args.idle_exit} must be > 0")
     codec = Codec.load(folds={"TSC1": args.tsc1_fold})
     pipeline, policy_id, refused = build_pipeline(args)
+    if refused and not args.passive_on_refusal:
+        print(f"ecoshift controller: policy refused: {refused}", file=sys.stderr)
+        return 2
     if refused:
         print(f"ecoshift controller: policy refused, staying PASSIVE: {refused}", file=sys.stderr)
+    label = f"PASSIVE (refused {args.policy})" if refused else getattr(pipeline.policy, "name", "?")
     period = float(getattr(pipeline.policy, "control_period_s", 0.1))
     logger = can.Logger(str(args.log)) if args.log else None
     port = open_bus(
@@ -504,15 +536,26 @@ def main(argv: list[str] | None = None) -> int:
         can_filters=None if logger else can_filters(codec),
     )
     print(
-        f"controller: {getattr(pipeline.policy, 'name', '?')} on {port.config.describe()}, "
+        f"controller: {label} on {port.config.describe()}, "
         f"period {period} s",
         flush=True,
     )
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
     rc = 0
     try:
-        rc = ctl.loop(args.max_cycles, args.idle_exit, repeat=not args.no_repeat)
-        if rc == 3:
+        rc = ctl.loop(
+            args.max_cycles,
+            3.0 if args.idle_exit is None else args.idle_exit,
+            repeat=not args.no_repeat,
+            idle_from_start=args.idle_exit is not None,
+        )
+        if rc == 1:
+            print(
+                f"ecoshift controller: no frame in {args.idle_exit:g} s since start-up "
+                "(--idle-exit); is the plant on this bus?",
+                file=sys.stderr,
+            )
+        elif rc == 3:
             print(
                 "ecoshift controller: bus failure reported by the supervisor, handed back",
                 file=sys.stderr,

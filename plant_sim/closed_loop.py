@@ -2,9 +2,13 @@
 
 Uses SocketCAN ``vcan0`` when it exists, else starts a python-can-remote hub on 127.0.0.1
 (``-i/-c`` pick any other bus). The controller runs the shipped policy (``policies/rl_a.onnx``
-by default, or ``--policy baseline``), the plant drives the cycle in lockstep (``--realtime``
-for HIL timing), and the run's metrics are printed beside the in-process baseline on the same
-cycle. Nothing is trained here.
+by default, found wherever the command runs, or ``--policy baseline``), the plant drives the
+cycle in lockstep (``--realtime`` for HIL timing), and the run's metrics are printed beside the
+in-process baseline on the same cycle. Nothing is trained here.
+
+Everything the nodes read (cycle, policy file, DBC, log suffix, a bus named by ``-i/-c``) is
+checked before either starts: a bad one is one line and exit code 2. A node that fails ends
+demo at once (exit code 1), after that node's own message.
 """
 
 from __future__ import annotations
@@ -14,16 +18,43 @@ import json
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 from controller.bus import add_bus_arguments, socketcan_available
 
-DEFAULT_POLICY = Path(__file__).parents[1] / "policies" / "rl_a.onnx"
+DEFAULT_POLICY = "rl_a.onnx"
+"""The shipped policy demo runs by default (found by :func:`controller.policy.resolve_policy_path`
+wherever the command runs)."""
+
+
+class DemoError(RuntimeError):
+    """A node of the closed loop failed; the message says which and how (the node's own message
+    has already been printed)."""
 
 
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "ecoshift.cli", *args]
+
+
+def _forward(stream, hide: str) -> None:
+    """Echo a child's stdout, leaving out lines naming ``hide`` (the temporary directory the
+    summaries go through: its files are deleted when demo ends, so their paths mean nothing)."""
+    for line in stream:
+        if hide not in line:
+            sys.stdout.write(line)
+            sys.stdout.flush()
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
 
 
 def run_closed_loop(
@@ -39,7 +70,8 @@ def run_closed_loop(
     timeout_s: float = 1800.0,
 ) -> tuple[dict, dict, float]:
     """Run controller + plant processes to the end of ``cycle``; returns (plant, controller
-    summaries, wall time)."""
+    summaries, wall time). A node that exits with an error stops the other one at once and
+    raises :class:`DemoError`."""
     bus = ["-i", interface, "-c", str(channel)]
     ctl_json, plant_json = workdir / "controller.json", workdir / "plant.json"
     ctl_cmd = _cli(
@@ -64,20 +96,72 @@ def run_closed_loop(
     if log is not None:
         plant_cmd += ["--log", str(log)]
     t0 = time.monotonic()
-    ctl = subprocess.Popen(ctl_cmd)
+    procs: dict[str, subprocess.Popen] = {}
+    threads = []
     try:
-        plant = subprocess.run(plant_cmd, timeout=timeout_s)
-        ctl_rc = ctl.wait(timeout=30)
+        for name, cmd in (("controller", ctl_cmd), ("plant", plant_cmd)):
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, bufsize=1)
+            procs[name] = proc
+            t = threading.Thread(target=_forward, args=(proc.stdout, str(workdir)), daemon=True)
+            t.start()
+            threads.append(t)
+        ctl, plant = procs["controller"], procs["plant"]
+        plant_done_at = None
+        while True:
+            time.sleep(0.05)
+            now = time.monotonic()
+            ctl_rc, plant_rc = ctl.poll(), plant.poll()
+            if plant_rc is not None and plant_rc != 0:
+                raise DemoError(f"the plant exited with code {plant_rc} (its message is above)")
+            if ctl_rc is not None and ctl_rc != 0:
+                raise DemoError(
+                    f"the controller exited with code {ctl_rc} (its message is above)"
+                )
+            if plant_rc == 0 and ctl_rc == 0:
+                break
+            if plant_rc == 0 and plant_done_at is None:
+                plant_done_at = now
+            if plant_done_at is not None and now - plant_done_at > 30:
+                raise DemoError("the controller did not exit within 30 s of the plant's end")
+            if now - t0 > timeout_s:
+                raise DemoError(f"the closed loop did not finish within {timeout_s:.0f} s")
     finally:
-        if ctl.poll() is None:
-            ctl.terminate()
-            ctl.wait(10)
+        for proc in procs.values():
+            _stop(proc)
+        for t in threads:
+            t.join(5)
     wall = time.monotonic() - t0
-    if plant.returncode != 0:
-        raise RuntimeError(f"plant exited with {plant.returncode}")
-    if ctl_rc != 0:
-        raise RuntimeError(f"controller exited with {ctl_rc}")
     return json.loads(plant_json.read_text()), json.loads(ctl_json.read_text()), wall
+
+
+def _preflight(args: argparse.Namespace) -> str:
+    """Validate everything the children would read before starting any of them: the cycle, the
+    policy file (every check the controller makes), the DBC, the log suffix and, when ``-i/-c``
+    name one, the bus. Returns the policy to run (a resolved path, or ``baseline``)."""
+    import can
+
+    from controller.codec import Codec
+    from controller.policy import check_policy_file, resolve_policy_path
+    from plant_sim.cycles import load_cycle
+
+    load_cycle(args.cycle)
+    if args.policy == "baseline":
+        policy = "baseline"
+    elif args.policy is None and not resolve_policy_path(DEFAULT_POLICY).is_file():
+        print(f"note: no shipped {DEFAULT_POLICY}; running the baseline in the controller process")
+        policy = "baseline"
+    else:
+        policy = str(check_policy_file(args.policy or DEFAULT_POLICY).resolve())
+    Codec.load()
+    if args.log is not None:
+        writers = getattr(can.io.logger, "MESSAGE_WRITERS", None)
+        suffix = "".join(args.log.suffixes[-2:]) if args.log.suffix == ".gz" else args.log.suffix
+        if writers is not None and suffix.removesuffix(".gz") not in writers:
+            raise ValueError(
+                f"--log {args.log}: python-can writes no {suffix or 'suffix-less'} log "
+                f"(use one of {', '.join(sorted(writers))})"
+            )
+    return policy
 
 
 def _row(name: str, m: dict, base: dict | None) -> str:
@@ -89,25 +173,40 @@ def _row(name: str, m: dict, base: dict | None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ecoshift demo", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="ecoshift demo",
+        description="Closed loop: the plant and the controller as separate processes on one "
+        "bus, then the run's scores beside the in-process baseline on the same cycle.",
+    )
     add_bus_arguments(p)
     p.add_argument(
-        "--policy", default=None, help=f"policy file or 'baseline' (default {DEFAULT_POLICY.name})"
+        "--policy",
+        default=None,
+        help=f"policy file or 'baseline' (default: the shipped policies/{DEFAULT_POLICY})",
     )
     p.add_argument(
-        "--cycle", default="ftp_hudds", help="shipped cycle name or time_s,speed_mps CSV"
+        "--cycle",
+        default="ftp_hudds",
+        help="shipped cycle name or time_s,speed_mps CSV (default: %(default)s)",
     )
     p.add_argument("--realtime", action="store_true", help="plant follows the wall clock (HIL)")
     p.add_argument("--log", type=Path, help="log the whole bus (.blf/.asc/.log by suffix)")
     p.add_argument("--json", type=Path, help="write both nodes' summaries and the comparison")
     args = p.parse_args(argv)
 
-    policy = args.policy or (str(DEFAULT_POLICY) if DEFAULT_POLICY.exists() else "baseline")
-    if args.policy is None and policy == "baseline":
-        print(f"note: {DEFAULT_POLICY} not found; running the baseline in the controller process")
+    from controller.bus import open_bus
+    from controller.policy import PolicyError
+    from plant_sim.cycles import CycleError
+
+    try:
+        policy = _preflight(args)
+    except (CycleError, PolicyError) as exc:
+        print(f"ecoshift demo: {exc}", file=sys.stderr)
+        return 2
     hub = None
     if args.interface or args.channel:
         interface, channel = args.interface or "socketcan", args.channel or "vcan0"
+        open_bus(interface, channel, args.bitrate).shutdown()  # unreachable: one line, exit 2
     elif socketcan_available("vcan0")[0]:
         interface, channel = "socketcan", "vcan0"
     else:
@@ -126,6 +225,9 @@ def main(argv: list[str] | None = None) -> int:
             plant, ctl, wall = run_closed_loop(
                 interface, channel, policy, args.cycle, Path(tmp), args.realtime, args.log
             )
+    except DemoError as exc:
+        print(f"ecoshift demo: {exc}", file=sys.stderr)
+        return 1
     finally:
         if hub is not None:
             hub.stop()
@@ -152,6 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         f"p99 {lat['p99']:.0f} us"
     )
     if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(
             json.dumps({"plant": plant, "controller": ctl, "baseline": base}, indent=2)
         )

@@ -2,7 +2,7 @@
 
 Shipped cycles live in ``plant_sim/cycle_data`` (see its SOURCES.md) and are named by their file
 stem; ``ftp_hudds`` is FTP-75 followed by HUDDS, the paper's training cycle. Any other cycle is a
-CSV file with the header ``time_s,speed_mps``; a malformed file raises :class:`CycleError`
+CSV file with the header ``time_s,speed_mps`` (or ``speed_kph``/``speed_mph``); a malformed file raises :class:`CycleError`
 naming the file and the line. ``a+b+c`` runs cycles (names or CSVs) back to back: a training
 mix that keeps the held-out cycles out of training.
 """
@@ -19,6 +19,9 @@ from pathlib import Path
 import numpy as np
 
 HEADER = ["time_s", "speed_mps"]
+#: Accepted speed columns and their exact factor to m/s (1 mph = 0.44704 m/s by definition).
+SPEED_UNITS = {"speed_mps": 1.0, "speed_kph": 1.0 / 3.6, "speed_mph": 0.44704}
+HEADERS_TEXT = " or ".join(f"time_s,{c}" for c in SPEED_UNITS)
 COMPOSED = {"ftp_hudds": ("ftp75", "hudds")}
 #: Upper bound on a plausible road speed (m/s): 300 km/h. Larger values are a unit mistake.
 MAX_PLAUSIBLE_SPEED_MPS = 300.0 / 3.6
@@ -72,14 +75,21 @@ def shipped_cycle_names() -> list[str]:
 
 
 def parse_cycle_csv(text: str, source: str, name: str) -> Cycle:
-    """Parse ``time_s,speed_mps`` CSV text; errors name ``source`` and the 1-based line."""
-    lines = text.splitlines()
+    """Parse cycle CSV text; errors name ``source`` and the 1-based line.
+
+    The header is ``time_s,speed_mps``, ``time_s,speed_kph`` or ``time_s,speed_mph`` (speeds
+    converted exactly to m/s). A UTF-8 byte-order mark (Excel's "CSV UTF-8") and blank lines at
+    the end of the file are accepted; a blank line between samples is an error."""
+    lines = text.removeprefix("\ufeff").splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
     if not lines:
-        raise CycleError(f"{source}: line 1: empty file, expected header {','.join(HEADER)}")
+        raise CycleError(f"{source}: line 1: empty file, expected header {HEADERS_TEXT}")
     reader = csv.reader(lines)
     header = [h.strip() for h in next(reader)]
-    if header != HEADER:
-        raise CycleError(f"{source}: line 1: expected header {','.join(HEADER)}, got {header}")
+    if len(header) != 2 or header[0] != HEADER[0] or header[1] not in SPEED_UNITS:
+        raise CycleError(f"{source}: line 1: expected header {HEADERS_TEXT}, got {header}")
+    to_mps = SPEED_UNITS[header[1]]
     times: list[float] = []
     speeds: list[float] = []
     for line_no, row in enumerate(reader, start=2):
@@ -88,7 +98,7 @@ def parse_cycle_csv(text: str, source: str, name: str) -> Cycle:
         if len(row) != 2:
             raise CycleError(f"{source}: line {line_no}: expected 2 fields, got {len(row)}: {row}")
         try:
-            t, v = float(row[0]), float(row[1])
+            t, v = float(row[0]), float(row[1]) * to_mps
         except ValueError:
             raise CycleError(f"{source}: line {line_no}: not a number: {row}") from None
         if not (math.isfinite(t) and math.isfinite(v)):
@@ -97,7 +107,8 @@ def parse_cycle_csv(text: str, source: str, name: str) -> Cycle:
             raise CycleError(f"{source}: line {line_no}: negative speed {v} m/s")
         if v > MAX_PLAUSIBLE_SPEED_MPS:
             raise CycleError(
-                f"{source}: line {line_no}: speed {v} m/s is above 300 km/h (km/h instead of m/s?)"
+                f"{source}: line {line_no}: speed {v} m/s is above 300 km/h "
+                f"(wrong unit? the header says {header[1]})"
             )
         if not times and t != 0.0:
             raise CycleError(f"{source}: line {line_no}: the first time must be 0 s, got {t}")
@@ -158,5 +169,5 @@ def load_cycle(name_or_path: str | Path) -> Cycle:
         return parse_cycle_csv(content, str(path), path.stem)
     raise CycleError(
         f"unknown cycle {text!r}: give a shipped name ({', '.join(shipped_cycle_names())}) "
-        "or a path to a time_s,speed_mps CSV"
+        f"or a path to a CSV with the header {HEADERS_TEXT}"
     )

@@ -16,6 +16,8 @@ The JSON file has the shape (later tools rely on these keys)::
                               "min_gap_m": ..., "distance_km": ..., "duration_s": ...,
                               "steps": ..., "wall_time_s": ..., "operating_points": {...}}}}
 
+A controller other than ``baseline`` is also run as the baseline on the same cycles, for the
+table's ``vs base`` column and each cycle's ``mpg_pct_vs_baseline`` (MPG gain in %).
 Non-finite numbers (MPG of a run that burnt no fuel) are written as null.
 """
 
@@ -101,21 +103,40 @@ def evaluate(
     grade: GradeProfile | None = None,
     dp_shift_cost_g: float = 0.5,
 ) -> list[RunResult]:
-    """Run ``controller`` over each cycle; cycles are loaded (and validated) first."""
+    """Run ``controller`` over each cycle; cycles and a policy file are loaded (and validated)
+    first, so a bad one fails before any run."""
     loaded = [load_cycle(c) for c in cycles]
     results = []
     if controller == "dp":
         for cyc in loaded:
             results.append(run_dp(cyc, params, grade=grade, shift_cost_g=dp_shift_cost_g))
         return results
-    if controller.lower().endswith(".onnx"):
-        for cyc in loaded:
-            results.append(run_policy_file(controller, cyc))
-        return results
+    if controller != "baseline":
+        policy_file = check_policy(controller)
+        if policy_file is not None:
+            for cyc in loaded:
+                results.append(run_policy_file(str(policy_file), cyc))
+            return results
     policy = make_policy(controller, params)
     for cyc in loaded:
         results.append(run_policy(policy, cyc, params, grade=grade))
     return results
+
+
+def check_policy(controller: str) -> Path | None:
+    """The policy file ``controller`` names (shipped names found wherever the command runs,
+    :func:`controller.policy.resolve_policy_path`), verified once; None if it names no ONNX
+    file. An unusable file raises :class:`PolicyError` before anything runs."""
+    from controller.policy import PolicyError as FileRefused
+    from controller.policy import check_policy_file, resolve_policy_path
+
+    path = resolve_policy_path(controller)
+    if path.suffix.lower() != ".onnx":
+        return None
+    try:
+        return check_policy_file(path)
+    except FileRefused as exc:
+        raise PolicyError(str(exc)) from exc
 
 
 def run_policy_file(path: str, cycle: Cycle) -> RunResult:
@@ -139,6 +160,10 @@ def run_policy_file(path: str, cycle: Cycle) -> RunResult:
     return RunResult(
         cycle.name, Path(path).stem, run.metrics, tr, ops, extras, time.perf_counter() - start
     )
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None
 
 
 def results_to_json(controller: str, params: PlantParams, results: list[RunResult]) -> dict:
@@ -165,17 +190,31 @@ def results_to_json(controller: str, params: PlantParams, results: list[RunResul
     }
 
 
-def format_table(controller: str, results: list[RunResult]) -> str:
-    """A fixed-width table of the main metrics."""
+def mpg_gain_pct(mpg: float, baseline_mpg: float) -> float:
+    """MPG gain over the baseline in % (NaN when either is not a positive finite number)."""
+    if not (math.isfinite(mpg) and math.isfinite(baseline_mpg) and baseline_mpg > 0):
+        return math.nan
+    return 100.0 * (mpg / baseline_mpg - 1.0)
+
+
+def format_table(
+    controller: str, results: list[RunResult], baseline: list[RunResult] | None = None
+) -> str:
+    """A fixed-width table of the main metrics; with ``baseline`` (the baseline's runs on the
+    same cycles) a ``vs base`` column gives the MPG gain in %."""
+    vs = f" {'vs base':>8}" if baseline is not None else ""
     header = (
-        f"{'cycle':<16} {'MPG':>6} {'fuel kg':>8} {'L/100km':>8} {'RMSE':>6} {'shifts':>6} "
+        f"{'cycle':<16} {'MPG':>6}{vs} {'fuel kg':>8} {'L/100km':>8} {'RMSE':>6} {'shifts':>6} "
         f"{'overr.':>6} {'coll.':>5} {'min gap':>7} {'km':>7} {'s':>6} {'wall s':>6}"
     )
     lines = [f"controller: {controller}", header, "-" * len(header)]
-    for r in results:
+    for i, r in enumerate(results):
         m = r.metrics
+        gain = ""
+        if baseline is not None:
+            gain = f" {mpg_gain_pct(m.mpg, baseline[i].metrics.mpg):+7.2f}%"
         lines.append(
-            f"{r.cycle:<16} {m.mpg:6.2f} {m.fuel_kg:8.3f} {m.l_per_100km:8.2f} "
+            f"{r.cycle:<16} {m.mpg:6.2f}{gain} {m.fuel_kg:8.3f} {m.l_per_100km:8.2f} "
             f"{m.accel_rmse:6.3f} {m.shifts:6d} {m.shift_overrides:6d} {m.collisions:5d} "
             f"{m.min_gap_m:7.2f} {m.distance_km:7.3f} {m.duration_s:6.0f} {r.wall_time_s:6.1f}"
         )
@@ -192,10 +231,13 @@ def main(argv: list[str] | None = None) -> int:
         results = evaluate(
             args.controller, cycles, params, grade=grade, dp_shift_cost_g=args.dp_shift_cost
         )
+        baseline = None
+        if args.controller != "baseline":  # the % column: the baseline on the same cycles
+            baseline = evaluate("baseline", cycles, params, grade=grade)
     except (CycleError, GradeProfileError, PolicyError, ValueError) as exc:
         print(f"ecoshift evaluate: {exc}", file=sys.stderr)
         return 2
-    print(format_table(args.controller, results))
+    print(format_table(args.controller, results, baseline))
     if args.traces:
         args.traces.mkdir(parents=True, exist_ok=True)
         stem = Path(args.controller).stem
@@ -204,6 +246,11 @@ def main(argv: list[str] | None = None) -> int:
                 np.savez_compressed(args.traces / f"{stem}_{r.cycle}.npz", **r.trace)
     if args.json:
         doc = results_to_json(args.controller, params, results)
+        if baseline is not None:
+            for entry, b in zip(doc["cycles"].values(), baseline):
+                entry["mpg_pct_vs_baseline"] = _finite_or_none(
+                    mpg_gain_pct(entry["mpg"] or math.nan, b.metrics.mpg)
+                )
         missing = [k for k in JSON_KEYS for e in doc["cycles"].values() if k not in e]
         assert not missing, missing
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -361,13 +361,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy-a",
         type=Path,
         default=None,
-        help="RL A policy file (default policies/rl_a.onnx if it exists)",
+        help="RL A policy file (default: the shipped policies/rl_a.onnx)",
     )
     p.add_argument(
         "--policy-b",
         type=Path,
         default=None,
-        help="RL B policy file (default policies/rl_b.onnx if it exists)",
+        help="RL B policy file (default: the shipped policies/rl_b.onnx)",
     )
     p.add_argument("--no-dp", action="store_true", help="leave out the DP-oracle row")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -378,22 +378,22 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``ecoshift report``; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    from controller.policy import PolicyError
+    from controller.policy import PolicyError, check_policy_file, resolve_policy_path
     from plant_sim.cycles import CycleError
 
     policies: dict[str, Path] = {}
-    for key, given, default in (
-        ("rl_a", args.policy_a, Path("policies/rl_a.onnx")),
-        ("rl_b", args.policy_b, Path("policies/rl_b.onnx")),
-    ):
-        if given is not None:
-            policies[key] = given
-        elif default.is_file():
-            policies[key] = default
-        else:
-            print(
-                f"ecoshift report: note: no {default}, leaving out {_label(key)}", file=sys.stderr
-            )
+    for key, given in (("rl_a", args.policy_a), ("rl_b", args.policy_b)):
+        # the shipped files are found wherever the command runs (one rule with demo/evaluate)
+        path = resolve_policy_path(given if given is not None else f"{key}.onnx")
+        if given is None and not path.is_file():
+            print(f"ecoshift report: note: no shipped {key}.onnx, leaving out {_label(key)}",
+                  file=sys.stderr)  # fmt: skip
+            continue
+        try:
+            policies[key] = check_policy_file(path)  # refused before anything runs
+        except PolicyError as exc:
+            print(f"ecoshift report: error: {exc}", file=sys.stderr)
+            return 2
     try:
         doc = build_report(
             args.out,

@@ -119,8 +119,8 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
 
 def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path):
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
-    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
     with can.Bus(interface="remote", channel=hub_url) as spy:
+        # the plant first: --idle-exit also counts from the controller's start-up
         plant = subprocess.Popen(
             cli(
                 "plant",
@@ -139,9 +139,10 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             stderr=subprocess.PIPE,
             text=True,
         )
+        ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 30
         active_seen = False
         while time.monotonic() < t_end:  # wait until the controller is in torque control
             m = spy.recv(0.5)
@@ -171,10 +172,11 @@ def test_refused_policy_keeps_the_controller_passive(hub_url, tmp_path):
     data = bytearray(policy.read_bytes())
     data[100] ^= 0xFF
     policy.write_bytes(bytes(data))
-    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json")
+    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json", "--passive-on-refusal")
     plant = run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
-    _out, err = ctl.communicate(timeout=60)
+    out, err = ctl.communicate(timeout=60)
     assert "policy refused" in err and "does not match the manifest" in err
+    assert "controller: PASSIVE (refused " in out and "baseline" not in out.splitlines()[0]
     summary = json.loads((tmp_path / "ctl.json").read_text())
     assert "ACTIVE" not in summary["modes"]
     assert plant["bus"]["override_periods"] == 0
@@ -206,7 +208,8 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
 
     hub2, url2 = start_hub_process()
     try:
-        ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "2")
+        # --idle-exit counts from start-up too: leave room for can.player's start-up
+        ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "10")
         status_id = Codec.load()["EcoStatus"].frame_id
         with can.Bus(interface="remote", channel=url2) as spy:  # wait until it listens
             deadline = time.monotonic() + 30

@@ -89,3 +89,40 @@ def test_unknown_names_and_missing_files():
         load_cycle("nope")
     with pytest.raises(CycleError, match="no such cycle file"):
         load_cycle("/nonexistent/cycle.csv")
+
+
+def test_excel_bom_and_trailing_blank_lines_are_accepted(tmp_path):
+    """Excel's "CSV UTF-8" starts with a byte-order mark; editors leave blank lines at the end."""
+    path = tmp_path / "excel.csv"
+    path.write_bytes("\ufefftime_s,speed_mps\r\n0,0\r\n10,5.5\r\n20,0\r\n\r\n\r\n".encode())
+    cyc = load_cycle(path)
+    assert cyc.time_s.tolist() == [0.0, 10.0, 20.0]
+    assert cyc.speed_mps.tolist() == [0.0, 5.5, 0.0]
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "mps"),
+    [("speed_kph", 36.0, 10.0), ("speed_kph", 50.0, 50.0 / 3.6), ("speed_mph", 10.0, 4.4704)],
+)
+def test_kph_and_mph_headers_convert_exactly(tmp_path, column, value, mps):
+    path = tmp_path / "units.csv"
+    path.write_text(f"time_s,{column}\n0,0\n1,{value}\n2,0\n")
+    cyc = load_cycle(path)
+    assert cyc.speed_mps[1] == mps  # exact: the same float as the hand conversion
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("\ufefft,v\n0,0\n", "line 1: expected header time_s,speed_mps or time_s,speed_kph"),
+        ("time_s,speed_kmh\n0,0\n1,2\n", "got ['time_s', 'speed_kmh']"),
+        ("time_s,speed_kph\n0,0\n1,400\n", "above 300 km/h (wrong unit? the header says"),
+        ("\n\n", "line 1: empty file"),
+    ],
+)
+def test_lenient_reader_keeps_clear_errors(tmp_path, content, message):
+    path = tmp_path / "bad.csv"
+    path.write_text(content, encoding="utf-8")
+    with pytest.raises(CycleError) as info:
+        load_cycle(str(path))
+    assert str(path) in str(info.value) and message in str(info.value)
