@@ -63,18 +63,21 @@ def markdown_table(path=None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ecoshift dbc", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="ecoshift dbc", description=__doc__.splitlines()[0].replace("``", "")
+    )
     p.add_argument("--dbc", default=None, help=f"DBC file (default {default_dbc_path()})")
     p.add_argument("--markdown", action="store_true", help="print the docs/can.md message table")
     args = p.parse_args(argv)
     if args.markdown:
         print(markdown_table(args.dbc))
         return 0
+    table = rows(args.dbc)  # load (and fail) before printing anything
     print(
         f"{'message':<13} {'ID':<11} {'PGN':<15} {'SA':<5} {'DA':<7} {'rate':>6} "
         f"{'timeout':>8}  sender"
     )
-    for r in rows(args.dbc):
+    for r in table:
         print(
             f"{r['name']:<13} {r['id']:<11} {r['pgn']:<15} {r['sa']:<5} {r['da']:<7} "
             f"{r['cycle_ms']!s:>6} {r['timeout_ms']!s:>8}  {r['sender']}"

@@ -183,6 +183,8 @@ def load_database(
 ) -> cantools.database.Database:
     """Load a DBC with cantools; the error names the file."""
     path = Path(path) if path is not None else default_dbc_path()
+    if not path.is_file():  # the same "<path>: no such ... file" as logs, cycles and policies
+        raise FileNotFoundError(f"{path}: no such DBC file")
     try:
         return cantools.database.load_file(str(path), strict=strict)
     except FileNotFoundError:

@@ -69,6 +69,9 @@ def save_checkpoint(
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        mask = os.umask(0o022)  # mkstemp makes 0600 files; give the mode open() would
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -76,15 +79,56 @@ def save_checkpoint(
     return path
 
 
+_EXPECTED = "expected a training checkpoint (.pt) written by `ecoshift train`, e.g. runs/rl_a/best.pt"
+
+
+def _is_onnx(path: Path) -> bool:
+    try:
+        import onnx
+
+        return len(onnx.load_from_string(path.read_bytes()).graph.node) > 0
+    except Exception:  # protobuf raises its own types for non-ONNX bytes
+        return False
+
+
+def _not_a_checkpoint(path: Path) -> str:
+    """What a file torch cannot read as a checkpoint is, and what was expected. torch's own
+    message is not shown: it suggests ``weights_only=False``, which would run pickled code."""
+    with open(path, "rb") as f:
+        head = f.read(512)
+    if not head:
+        what = "an empty file"
+    elif head.startswith(b"PK\x03\x04"):
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(path) as z:
+                damaged = z.testzip() is not None
+        except (zipfile.BadZipFile, OSError, EOFError):
+            damaged = True
+        what = (
+            "a truncated or damaged torch file"
+            if damaged
+            else "a torch file holding more than tensors and plain values (refused unread)"
+        )
+    elif path.stat().st_size < 64 << 20 and _is_onnx(path):
+        what = "an ONNX policy file, not a checkpoint (export turns a checkpoint into one)"
+    elif b"\x00" not in head and all(c in b"\t\n\r" or c >= 32 for c in head):
+        what = "a text file"
+    else:
+        what = "not a torch file (truncated or another format)"
+    return f"{what}; {_EXPECTED}"
+
+
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Read a checkpoint (weights only, CPU). Errors name the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
+        raise FileNotFoundError(f"{path}: no such checkpoint file")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for corrupt files
-        raise ValueError(f"checkpoint {path} could not be read: {exc}") from exc
+        raise ValueError(f"{path}: {_not_a_checkpoint(path)}") from exc
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         fmt = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise ValueError(f"checkpoint {path}: format {fmt!r}, expected {FORMAT!r}")

@@ -404,12 +404,21 @@ class ExportReport:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
+def umask_file_mode() -> int:
+    """The mode ``open()`` would give a new file (0o666 minus the umask). ``mkstemp`` makes its
+    files 0600, which would leave policy files unreadable to the rest of a team or a service."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
+        os.chmod(tmp, umask_file_mode())
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -281,6 +281,43 @@ def test_cli_bad_checkpoint_is_an_error_naming_the_file(tmp_path, capsys):
     assert "junk.pt" in capsys.readouterr().err
 
 
+def test_cli_bad_checkpoints_say_what_the_file_is(tmp_path, capsys, exported):
+    """A text file, an ONNX policy, a truncated checkpoint, an empty file: each message says
+    what the file is and what export expects, and never suggests weights_only=False."""
+    ckpt, _ = _checkpoint(tmp_path, run={})
+    cases = {
+        "notes.pt": (b"hello, this is text\n", "a text file"),
+        "policy.pt": (exported.path.read_bytes(), "an ONNX policy file"),
+        "half.pt": (ckpt.read_bytes()[: ckpt.stat().st_size // 2], "a truncated or damaged"),
+        "empty.pt": (b"", "an empty file"),
+    }
+    for name, (data, what) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        rc = main(["--checkpoint", str(tmp_path / name), "-o", str(tmp_path / "p.onnx")])
+        err = capsys.readouterr().err
+        assert rc == 2, name
+        assert f"{tmp_path / name}: {what}" in err and "expected a training checkpoint" in err
+        assert "weights_only" not in err and len(err.strip().splitlines()) == 1, err
+    rc = main(["--checkpoint", str(exported.path), "-o", str(tmp_path / "p.onnx")])
+    assert rc == 2 and "an ONNX policy file" in capsys.readouterr().err
+    rc = main(["--checkpoint", str(tmp_path / "nope.pt"), "-o", str(tmp_path / "p.onnx")])
+    assert rc == 2 and f"{tmp_path / 'nope.pt'}: no such checkpoint file" in capsys.readouterr().err
+
+
+def test_exported_files_get_the_umask_mode_not_0600(tmp_path, actor):
+    """mkstemp makes 0600 files; a policy file must be readable like any file the user makes."""
+    import os
+
+    old = os.umask(0o022)
+    try:
+        rep = export_policy(actor, tmp_path / "p.onnx", META, parity_states=10)
+        ckpt, _ = _checkpoint(tmp_path, run={})
+    finally:
+        os.umask(old)
+    for path in (rep.path, rep.manifest_path, ckpt):
+        assert (path.stat().st_mode & 0o777) == 0o644, path
+
+
 def test_large_gear_logits_are_judged_by_their_probabilities(tmp_path):
     """A trained gear head reaches logits of ~50, where float32 round-off alone exceeds 1e-5
     absolute; the export judges the action distribution (probabilities to 1e-5), not the
