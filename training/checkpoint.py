@@ -79,7 +79,9 @@ def save_checkpoint(
     return path
 
 
-_EXPECTED = "expected a training checkpoint (.pt) written by `ecoshift train`, e.g. runs/rl_a/best.pt"
+_EXPECTED = (
+    "expected a training checkpoint (.pt) written by `ecoshift train`, e.g. runs/rl_a/best.pt"
+)
 
 
 def _is_onnx(path: Path) -> bool:
