@@ -3,8 +3,8 @@
 Shipped cycles live in ``plant_sim/cycle_data`` (see its SOURCES.md) and are named by their file
 stem; ``ftp_hudds`` is FTP-75 followed by HUDDS, the paper's training cycle. Any other cycle is a
 CSV file with the header ``time_s,speed_mps`` (or ``speed_kph``/``speed_mph``); a malformed file
-raises :class:`CycleError` naming the file and the line. ``a+b+c`` runs cycles (names or CSVs) back to back: a training
-mix that keeps the held-out cycles out of training.
+raises :class:`CycleError` naming the file and the line. ``a+b+c`` runs cycles (names or CSVs)
+back to back: a training mix that keeps the held-out cycles out of training.
 """
 
 from __future__ import annotations
