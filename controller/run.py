@@ -467,9 +467,7 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
     if args.policy == "baseline":
         return ControlPipeline(BaselinePolicy(), limits=limits), 0, None
     try:
-        pol = OnnxPolicy(
-            resolve_policy_path(args.policy), explore=args.explore, seed=args.seed
-        )
+        pol = OnnxPolicy(resolve_policy_path(args.policy), explore=args.explore, seed=args.seed)
     except PolicyError as exc:
         return ControlPipeline(BaselinePolicy(), limits=limits, model_verified=False), 0, str(exc)
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
@@ -536,8 +534,7 @@ def main(argv: list[str] | None = None) -> int:
         can_filters=None if logger else can_filters(codec),
     )
     print(
-        f"controller: {label} on {port.config.describe()}, "
-        f"period {period} s",
+        f"controller: {label} on {port.config.describe()}, period {period} s",
         flush=True,
     )
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)

@@ -114,9 +114,7 @@ def run_closed_loop(
             if plant_rc is not None and plant_rc != 0:
                 raise DemoError(f"the plant exited with code {plant_rc} (its message is above)")
             if ctl_rc is not None and ctl_rc != 0:
-                raise DemoError(
-                    f"the controller exited with code {ctl_rc} (its message is above)"
-                )
+                raise DemoError(f"the controller exited with code {ctl_rc} (its message is above)")
             if plant_rc == 0 and ctl_rc == 0:
                 break
             if plant_rc == 0 and plant_done_at is None:
