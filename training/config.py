@@ -360,8 +360,21 @@ PRESETS: dict[str, TrainPreset] = {
         replay=ReplayConfig(capacity_transitions=300_000, min_transitions_to_learn=2_000),
         max_learner_updates=15_000,
     ),
+    "smoke": TrainPreset(
+        name="smoke",
+        learner=LearnerConfig(
+            actor_lr=1e-4,
+            hidden_sizes=(32, 32),
+            sequences_per_batch=8,
+            num_action_samples=8,
+        ),
+        replay=ReplayConfig(capacity_transitions=50_000, min_transitions_to_learn=1_000),
+        max_learner_updates=2_000,
+    ),
 }
-"""Named presets. ``paper`` = Table 1; ``cpu`` = 2-core budget (see CPU_PRESET_RATIONALE)."""
+"""Named presets. ``paper`` = Table 1; ``cpu`` = 2-core budget (see CPU_PRESET_RATIONALE);
+``smoke`` = a tiny network and batch, so ``ecoshift train --smoke`` runs the whole chain (warm
+start, training, evaluation, export) in about a minute (training/train.py's RUN_DEFAULTS)."""
 
 
 def get_preset(name: str) -> TrainPreset:

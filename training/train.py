@@ -122,8 +122,19 @@ class TrainLoopConfig:
 LOOP_PRESETS: dict[str, TrainLoopConfig] = {
     "cpu": TrainLoopConfig(),
     "paper": TrainLoopConfig(env_steps_per_update=8),
+    "smoke": TrainLoopConfig(
+        num_envs=2, env_steps_per_update=16, critic_warmup_updates=30, bc_steps=200
+    ),
 }
 """Loop settings per learner preset (flags override them)."""
+
+RUN_DEFAULTS: dict[str, dict[str, Any]] = {"smoke": {"cycle": "nycc", "cycles": 1}}
+"""``--cycle``/``--cycles`` defaults per preset (else ftp_hudds and 10). ``smoke`` trains a tiny
+policy end to end (warm start, one NYCC cycle, evaluation, export) in about a minute: a check
+that the whole chain works on this machine, not a policy worth using."""
+
+RUN_FILES = ("last.pt", "best.pt", "curves.csv", "curves.png", "train.log")
+"""What a run writes into ``--out`` (and what ``--overwrite`` replaces)."""
 
 
 def score(mpg_gain_pct: float, accel_rmse: float, collisions: int, rmse_max: float) -> float:
@@ -139,20 +150,36 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ecoshift train",
         description="Train the hybrid MPO + Retrace agent in the batched simulator.",
     )
-    p.add_argument("--preset", default="cpu", help="learner preset: cpu or paper (default cpu)")
+    p.add_argument(
+        "--preset", default=None, help="learner preset: cpu, paper or smoke (default cpu)"
+    )
+    p.add_argument(
+        "--smoke",
+        action="store_true",
+        help="same as --preset smoke: a tiny policy end to end in about a minute",
+    )
     p.add_argument("--reward", default="A", choices=("A", "B"), help="eq. (7) weight set")
     p.add_argument("--seed", type=int, default=0, help="seed of everything (default 0)")
     p.add_argument("--out", type=Path, required=True, help="run directory, e.g. runs/rl_a")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument(
-        "--cycles", type=int, default=10, help="training cycles to reach in total (default 10)"
+        "--overwrite",
+        action="store_true",
+        help="replace the run in a non-empty OUT (its checkpoints, curves and log); without it "
+        "(or --resume) a non-empty OUT is refused",
+    )
+    p.add_argument(
+        "--cycles",
+        type=int,
+        default=None,
+        help="training cycles to reach in total (default 10; smoke: 1)",
     )
     p.add_argument("--export", type=Path, metavar="P.onnx", help="export the best policy here")
     p.add_argument(
         "--cycle",
-        default="ftp_hudds",
+        default=None,
         metavar="NAME_OR_CSV",
-        help="training cycle (default ftp_hudds)",
+        help="training cycle (default ftp_hudds; smoke: nycc)",
     )
     p.add_argument(
         "--eval-cycle",
@@ -208,6 +235,56 @@ def _loop_config(args: argparse.Namespace) -> TrainLoopConfig:
         if getattr(args, k) is not None
     }
     return dataclasses.replace(base, **overrides)
+
+
+def _apply_run_defaults(args: argparse.Namespace) -> None:
+    """Fill ``--preset``, ``--cycle`` and ``--cycles`` from ``--smoke`` and the preset."""
+    if args.smoke:
+        if args.preset not in (None, "smoke"):
+            raise ValueError(f"--smoke and --preset {args.preset} contradict each other")
+        args.preset = "smoke"
+    args.preset = args.preset or "cpu"
+    defaults = {"cycle": "ftp_hudds", "cycles": 10, **RUN_DEFAULTS.get(args.preset, {})}
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
+
+
+def check_out_dir(out: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to start a fresh run in a non-empty run directory: starting over deletes its
+    checkpoints, and an interrupted new run would leave nothing of either."""
+    if resume and overwrite:
+        raise ValueError("--resume continues the run in --out, --overwrite replaces it: pick one")
+    if resume or overwrite or not out.exists():
+        return
+    if not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a run directory")
+    found = sorted(p.name for p in out.iterdir())
+    if found:
+        shown = ", ".join(found[:5]) + (", …" if len(found) > 5 else "")
+        raise ValueError(
+            f"--out {out} is not empty ({shown}): --resume continues that run, --overwrite "
+            "replaces it, or choose another --out"
+        )
+
+
+def best_summary(run: dict[str, Any], rmse_max: float) -> str:
+    """The end-of-run line on the kept policy. Cycle 0 (the warm start) is kept as the fallback
+    even when no cycle is admissible; the line then says why instead of ``score -inf``."""
+    ev = run.get("best_eval") or {}
+    what = (
+        f"MPG {ev['mpg']:.3f} ({ev['mpg_gain_pct']:+.2f} %), RMSE {ev['accel_rmse']:.3f}, "
+        f"{ev['collisions']} collisions"
+        if ev
+        else "not evaluated"
+    )
+    head = f"best cycle {run['best_cycle']:g}: {what}"
+    if math.isfinite(float(run["best_score"])):
+        return f"{head}; score {float(run['best_score']):+.2f} % MPG"
+    return (
+        f"{head}; no cycle met the bounds (RMSE <= {rmse_max:g} m/s², 0 collisions), so the "
+        "warm-started policy of cycle 0 is kept"
+    )
 
 
 def _dbc_sha256() -> str:
@@ -299,6 +376,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
+        _apply_run_defaults(args)
+        check_out_dir(args.out, args.resume, args.overwrite)
         return _train(args, argv)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"ecoshift train: error: {exc}", file=sys.stderr)
@@ -336,9 +415,15 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     out.mkdir(parents=True, exist_ok=True)
     last_path, best_path = out / "last.pt", out / "best.pt"
     csv_path, png_path = out / "curves.csv", out / "curves.png"
-    if not args.resume:  # a fresh run starts a fresh log (a resumed one appends)
-        (out / "train.log").unlink(missing_ok=True)
+    if args.overwrite:  # asked for: replace the run's own files (nothing else in --out)
+        for name in RUN_FILES:
+            (out / name).unlink(missing_ok=True)
     log = _Log(out / "train.log", echo=not args.no_progress)
+    log(
+        f"train {out}: preset {args.preset}, reward {args.reward}, seed {args.seed}, cycle "
+        f"{args.cycle}, {args.cycles} cycles"
+        + ("" if args.resume else "; evaluating the baseline, then the warm start")
+    )
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
 
@@ -393,12 +478,15 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             f"{learner.num_updates} updates, {len(replay)} transitions, {kept} log rows"
         )
     else:
-        for stale in (last_path, best_path, csv_path, png_path):
-            stale.unlink(missing_ok=True)
         baseline_eval = run_policy(
             make_policy("baseline", params), eval_cycle, params, record_trace=False
         ).metrics
         seed_steps = steps_per_cycle if loop.baseline_seed_steps < 0 else loop.baseline_seed_steps
+        log(
+            f"baseline on {eval_cycle.name}: MPG {baseline_eval.mpg:.3f}; warm start: "
+            f"{loop.num_envs} trucks x {seed_steps} steps of baseline driving"
+            + (f", then {loop.bc_steps} behaviour-cloning steps" if loop.bc_steps else "")
+        )
         if seed_steps > 0:
             data = collect_baseline(
                 env, seed_steps, torque_scale, replay=replay, seed=args.seed + 7919
@@ -628,7 +716,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
 
     log(
         f"done: {run['training_cycles']} cycles, {learner.num_updates} updates, "
-        f"{run['wall_time_s']:.0f} s; best cycle {run['best_cycle']} score {run['best_score']}"
+        f"{run['wall_time_s']:.0f} s; {best_summary(run, loop.eval_rmse_max)}"
     )
     if args.export is not None:
         best = load_checkpoint(best_path)

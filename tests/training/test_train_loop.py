@@ -163,3 +163,65 @@ def test_probes_inside_a_cycle_log_rows_and_leave_training_unchanged(tmp_path, s
     best = load_checkpoint(probed / "best.pt")
     assert best["run"]["best_cycle"] == pytest.approx(best_row["cycle"])
     assert best["learner"]["num_updates"] == best["run"]["best_updates"]
+
+
+def test_a_non_empty_out_is_refused_unless_resume_or_overwrite(tmp_path, slice_csv, capsys):
+    """Starting a fresh run over an old one would delete its checkpoints before the new run has
+    any: refused, and nothing in the directory is touched."""
+    out = tmp_path / "old_run"
+    out.mkdir()
+    (out / "best.pt").write_bytes(b"the user's old checkpoint")
+    (out / "notes.txt").write_text("mine")
+    assert main(tiny_args(slice_csv, out, 0)) == 2
+    err = capsys.readouterr().err
+    assert "is not empty (best.pt, notes.txt)" in err and "--overwrite" in err
+    assert (out / "best.pt").read_bytes() == b"the user's old checkpoint"
+    assert main(tiny_args(slice_csv, out, 0, "--resume", "--overwrite")) == 2
+    assert "pick one" in capsys.readouterr().err
+    assert main(tiny_args(slice_csv, out, 0, "--overwrite")) == 0
+    assert (out / "notes.txt").read_text() == "mine"  # --overwrite replaces only run files
+    assert load_checkpoint(out / "best.pt")["run"]["training_cycles"] == 0
+
+
+def test_progress_lines_come_before_the_warm_start_work(tmp_path, slice_csv, capsys):
+    """The first minute of a run (baseline evaluation, warm start) prints what it is doing."""
+    args = [a for a in tiny_args(slice_csv, tmp_path / "r", 0) if a != "--no-progress"]
+    assert main(args) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip()]
+    assert lines[0].startswith(f"train {tmp_path / 'r'}: preset cpu") and "warm start" in lines[0]
+    assert lines[1].startswith("baseline on ftp_slice60: MPG ")
+    assert "4 trucks x 600 steps" in lines[1]
+    assert lines[2].startswith("warm start: 2400 baseline transitions")
+
+
+def test_best_summary_explains_a_kept_cycle_0_instead_of_score_inf():
+    from training.train import best_summary
+
+    ev = {"mpg": 6.4, "mpg_gain_pct": -10.8, "accel_rmse": 0.47, "shifts": 9, "collisions": 0}
+    line = best_summary({"best_cycle": 0, "best_score": -math.inf, "best_eval": ev}, 0.40)
+    assert "inf" not in line
+    assert line.startswith("best cycle 0: MPG 6.400 (-10.80 %), RMSE 0.470, 0 collisions")
+    assert "no cycle met the bounds (RMSE <= 0.4 m/s², 0 collisions)" in line
+    good = best_summary({"best_cycle": 2, "best_score": 1.5, "best_eval": ev}, 0.40)
+    assert good.endswith("score +1.50 % MPG")
+
+
+@pytest.mark.slow
+def test_smoke_preset_trains_and_exports_a_tiny_policy_end_to_end(tmp_path):
+    """`ecoshift train --smoke`, the README's first-hour step: the whole CLI process, warm
+    start to a policy file the controller accepts (timing: see the README, not asserted)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "smoke"
+    r = subprocess.run(
+        [sys.executable, "-m", "ecoshift.cli", "train", "--smoke", "--out", str(out),
+         "--export", str(out / "smoke.onnx"), "--no-progress"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    pol = OnnxPolicy(out / "smoke.onnx")
+    assert pol.metadata["provenance"]["preset"] == "smoke"
+    run = load_checkpoint(out / "last.pt")["run"]
+    assert run["training_cycles"] == 1 and run["training_cycle_names"] == ["nycc"]
+    assert run["learner_config"]["hidden_sizes"] == [32, 32]
