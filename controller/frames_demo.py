@@ -1,4 +1,4 @@
-"""``ecoshift demo`` (foundation stage): two processes exchange J1939 frames over a hub.
+"""``ecoshift bus-demo``: two processes exchange J1939 frames over a hub (codec showcase).
 
 Starts a hub on 127.0.0.1 (unless ``-i/-c`` name a bus), starts a *sender* process that plays
 the truck's ECUs for a moment (EEC1, EEC2, EBC1, CCVS1, ETC1, ETC2, LFE1, ACCS, EC1 over BAM and
@@ -131,7 +131,9 @@ def receive_and_print(bus, codec: Codec, expected: int, timeout_s: float = 10.0)
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ecoshift demo", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="ecoshift bus-demo", description=__doc__.splitlines()[0].replace("``", "")
+    )
     add_bus_arguments(p)
     p.add_argument("--send", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)

@@ -474,7 +474,9 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ecoshift controller", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="ecoshift controller", description=__doc__.splitlines()[0].replace("``", "")
+    )
     add_bus_arguments(p)
     p.add_argument(
         "--policy", required=True, help="policy file (P.onnx with P.manifest.json) or 'baseline'"

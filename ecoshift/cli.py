@@ -3,7 +3,10 @@
 Each entry names a ``module:function`` taking ``argv`` and returning an exit code, so a missing
 optional dependency (torch for ``train``) breaks only the command that needs it, and
 ``ecoshift --help`` never imports plant_sim or training. ``--debug`` shows tracebacks; otherwise
-a known error ends the command with one line on stderr and exit code 2.
+a known error ends the command with one line on stderr and exit code 2, and any other exception
+with one ``internal error`` line and exit code 1 (tests/test_cli_failures.py walks every command
+with bad arguments, missing files and a missing bus and accepts neither a traceback nor an
+internal error).
 """
 
 from __future__ import annotations
@@ -104,6 +107,15 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"ecoshift {name}: {exc}", file=sys.stderr)
         return 2
+    except Exception as exc:  # a bug or an error nobody anticipated: still one line, no traceback
+        if debug:
+            raise
+        print(
+            f"ecoshift {name}: internal error: {type(exc).__name__}: {exc} "
+            "(run 'ecoshift --debug ...' for the traceback, and please report it)",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

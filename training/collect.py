@@ -122,19 +122,11 @@ def collect(
     """Run every (cycle, seed) and write ``out/manifest.json``; returns the manifest."""
     from tqdm import tqdm
 
-    from plant_sim.cycles import load_cycle
-
     if not fmt.startswith("."):
         fmt = "." + fmt
+    policy = check_inputs(policy, cycles)
     out.mkdir(parents=True, exist_ok=True)
-    policy_sha = None
-    if policy != "baseline":
-        p = Path(policy)
-        if not p.is_file():
-            raise FileNotFoundError(f"--policy {policy}: no such file")
-        policy_sha = _sha256(p)
-    for c in cycles:
-        load_cycle(c)  # fail before any process starts, naming the file and line
+    policy_sha = None if policy == "baseline" else _sha256(Path(policy))
     bus = ["-i", interface, "-c", str(channel)]
     runs = []
     jobs = [(c, s) for c in cycles for s in seeds]
@@ -186,7 +178,9 @@ def collect(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ecoshift collect", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="ecoshift collect", description=__doc__.splitlines()[0].replace("``", "")
+    )
     add_bus_arguments(p)
     p.add_argument("--policy", required=True, help="policy file P.onnx or 'baseline'")
     p.add_argument(
@@ -204,10 +198,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_inputs(policy: str, cycles: list[str]) -> str:
+    """Fail before any bus or process starts: the policy file gets every check the controller
+    makes, each cycle is loaded (errors name the file and line). Returns the policy to run."""
+    from plant_sim.cycles import load_cycle
+
+    if policy != "baseline":
+        from controller.policy import check_policy_file
+
+        policy = str(check_policy_file(policy))
+    for c in cycles:
+        load_cycle(c)
+    return policy
+
+
 def open_collect_bus(interface: str | None, channel: str | None):
     """(interface, channel, hub or None): the given bus, vcan0, or a hub we start."""
     if interface or channel:
-        return interface or "socketcan", channel or "vcan0", None
+        from controller.bus import open_bus
+
+        interface, channel = interface or "socketcan", channel or "vcan0"
+        open_bus(interface, channel).shutdown()  # unreachable: one line before any node starts
+        return interface, channel, None
     if socketcan_available("vcan0")[0]:
         return "socketcan", "vcan0", None
     from controller.hub import Hub
@@ -220,6 +232,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     cycles = args.cycle or ["ftp_hudds"]
+    try:
+        check_inputs(args.policy, cycles)
+    except (FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"ecoshift collect: error: {exc}", file=sys.stderr)
+        return 2
     interface, channel, hub = open_collect_bus(args.interface, args.channel)
     if hub is not None:
         print(f"no vcan0 here: started a CAN hub at {hub.url}", flush=True)

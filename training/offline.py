@@ -514,7 +514,7 @@ def build_iterate_parser() -> argparse.ArgumentParser:
 def iterate_main(argv: list[str] | None = None) -> int:
     """``ecoshift collect-train``: round i collects with round i-1's policy (seeds shifted by
     i x len(seeds)), trains on all logs so far (continuing round i-1's learner), exports."""
-    from training.collect import collect, open_collect_bus
+    from training.collect import check_inputs, collect, open_collect_bus
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_iterate_parser().parse_args(argv)
@@ -522,6 +522,11 @@ def iterate_main(argv: list[str] | None = None) -> int:
         print("ecoshift collect-train: --rounds must be >= 1", file=sys.stderr)
         return 2
     cycles = args.cycle or ["ftp_hudds"]
+    try:
+        check_inputs(args.policy, cycles)  # before a bus or a hub
+    except (FileNotFoundError, RuntimeError, ValueError) as exc:
+        print(f"ecoshift collect-train: error: {exc}", file=sys.stderr)
+        return 2
     interface, channel, hub = open_collect_bus(args.interface, args.channel)
     policy = args.policy
     logs: list[Path] = []

@@ -378,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _apply_run_defaults(args)
         check_out_dir(args.out, args.resume, args.overwrite)
+        from plant_sim.cycles import load_cycle
+
+        for c in (args.cycle, args.eval_cycle or args.cycle):  # before torch and --out
+            load_cycle(c)
         return _train(args, argv)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"ecoshift train: error: {exc}", file=sys.stderr)
