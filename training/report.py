@@ -379,8 +379,14 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     from controller.policy import PolicyError, check_policy_file, resolve_policy_path
-    from plant_sim.cycles import CycleError
+    from plant_sim.cycles import CycleError, load_cycle
 
+    try:
+        for c in args.cycle or DEFAULT_CYCLES:  # every input is checked before any run
+            load_cycle(c)
+    except CycleError as exc:
+        print(f"ecoshift report: error: {exc}", file=sys.stderr)
+        return 2
     policies: dict[str, Path] = {}
     for key, given in (("rl_a", args.policy_a), ("rl_b", args.policy_b)):
         # the shipped files are found wherever the command runs (one rule with demo/evaluate)
