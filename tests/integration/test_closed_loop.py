@@ -345,16 +345,23 @@ def test_bus_loss_hands_back_and_exits_non_zero_with_flushed_summary(tmp_path):
 
 
 def test_demo_main_command_runs_the_shipped_policy_over_the_bus(tmp_path):
-    """The README's main command, on a short cycle: hub, plant and controller processes."""
+    """The README's main command, on a short cycle: hub, plant and controller processes, run
+    from a directory without policies/ (the shipped policy is found wherever demo runs)."""
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     r = subprocess.run(
-        cli("demo", "--cycle", cycle, "--json", str(tmp_path / "demo.json")),
+        cli("demo", "--cycle", cycle, "--json", "demo.json"),
         capture_output=True,
         text=True,
         timeout=300,
+        cwd=tmp_path,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "over the bus" in r.stdout and "baseline (in process)" in r.stdout
+    assert "rl_a over the bus" in r.stdout and "baseline (in process)" in r.stdout
+    # no path of a file demo has already deleted (its nodes' summaries go through a temp dir)
+    for line in r.stdout.splitlines():
+        if line.startswith("wrote "):
+            for name in line[len("wrote ") :].split(", "):
+                assert (tmp_path / name).exists(), line
     doc = json.loads((tmp_path / "demo.json").read_text())
     assert doc["controller"]["modes"].get("ACTIVE", 0) > 0.9 * doc["controller"]["cycles"]
     bus = metrics(doc["plant"])
