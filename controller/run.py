@@ -572,6 +572,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = ctl.summary()
         summary["exit_code"] = rc
         if refused:
+            summary["controller"] = label  # never "baseline": nothing drove
             summary["policy_refused"] = refused
         if args.json:
             args.json.write_text(json.dumps(summary, indent=2))

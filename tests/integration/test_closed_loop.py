@@ -179,6 +179,7 @@ def test_refused_policy_keeps_the_controller_passive(hub_url, tmp_path):
     assert "controller: PASSIVE (refused " in out and "baseline" not in out.splitlines()[0]
     summary = json.loads((tmp_path / "ctl.json").read_text())
     assert "ACTIVE" not in summary["modes"]
+    assert summary["controller"].startswith("PASSIVE (refused ")
     assert plant["bus"]["override_periods"] == 0
     assert metrics(plant)["collisions"] == 0
 
