@@ -119,8 +119,8 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
 
 def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path):
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
-    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
     with can.Bus(interface="remote", channel=hub_url) as spy:
+        # the plant first: --idle-exit also counts from the controller's start-up
         plant = subprocess.Popen(
             cli(
                 "plant",
@@ -139,9 +139,10 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             stderr=subprocess.PIPE,
             text=True,
         )
+        ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
-        t_end = time.monotonic() + 10
+        t_end = time.monotonic() + 30
         active_seen = False
         while time.monotonic() < t_end:  # wait until the controller is in torque control
             m = spy.recv(0.5)
@@ -171,12 +172,14 @@ def test_refused_policy_keeps_the_controller_passive(hub_url, tmp_path):
     data = bytearray(policy.read_bytes())
     data[100] ^= 0xFF
     policy.write_bytes(bytes(data))
-    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json")
+    ctl = start_controller(hub_url, str(policy), tmp_path / "ctl.json", "--passive-on-refusal")
     plant = run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
-    _out, err = ctl.communicate(timeout=60)
+    out, err = ctl.communicate(timeout=60)
     assert "policy refused" in err and "does not match the manifest" in err
+    assert "controller: PASSIVE (refused " in out and "baseline" not in out.splitlines()[0]
     summary = json.loads((tmp_path / "ctl.json").read_text())
     assert "ACTIVE" not in summary["modes"]
+    assert summary["controller"].startswith("PASSIVE (refused ")
     assert plant["bus"]["override_periods"] == 0
     assert metrics(plant)["collisions"] == 0
 
@@ -206,7 +209,8 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
 
     hub2, url2 = start_hub_process()
     try:
-        ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "2")
+        # --idle-exit counts from start-up too: leave room for can.player's start-up
+        ctl2 = start_controller(url2, "baseline", tmp_path / "ctl2.json", "--idle-exit", "10")
         status_id = Codec.load()["EcoStatus"].frame_id
         with can.Bus(interface="remote", channel=url2) as spy:  # wait until it listens
             deadline = time.monotonic() + 30
@@ -342,16 +346,23 @@ def test_bus_loss_hands_back_and_exits_non_zero_with_flushed_summary(tmp_path):
 
 
 def test_demo_main_command_runs_the_shipped_policy_over_the_bus(tmp_path):
-    """The README's main command, on a short cycle: hub, plant and controller processes."""
+    """The README's main command, on a short cycle: hub, plant and controller processes, run
+    from a directory without policies/ (the shipped policy is found wherever demo runs)."""
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     r = subprocess.run(
-        cli("demo", "--cycle", cycle, "--json", str(tmp_path / "demo.json")),
+        cli("demo", "--cycle", cycle, "--json", "demo.json"),
         capture_output=True,
         text=True,
         timeout=300,
+        cwd=tmp_path,
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "over the bus" in r.stdout and "baseline (in process)" in r.stdout
+    assert "rl_a over the bus" in r.stdout and "baseline (in process)" in r.stdout
+    # no path of a file demo has already deleted (its nodes' summaries go through a temp dir)
+    for line in r.stdout.splitlines():
+        if line.startswith("wrote "):
+            for name in line[len("wrote ") :].split(", "):
+                assert (tmp_path / name).exists(), line
     doc = json.loads((tmp_path / "demo.json").read_text())
     assert doc["controller"]["modes"].get("ACTIVE", 0) > 0.9 * doc["controller"]["cycles"]
     bus = metrics(doc["plant"])
