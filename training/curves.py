@@ -11,7 +11,14 @@ import math
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CSV_COLUMNS", "append_row", "plot_curves", "read_rows", "truncate_rows"]
+__all__ = [
+    "CSV_COLUMNS",
+    "append_row",
+    "plot_curves",
+    "plot_seed_curves",
+    "read_rows",
+    "truncate_rows",
+]
 
 CSV_COLUMNS: tuple[str, ...] = (
     "cycle",
@@ -142,3 +149,63 @@ def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
     png_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png_path, dpi=110)
     plt.close(fig)
+
+
+def plot_seed_curves(
+    runs: dict[str, Path], png_path: Path, title: str = "", baseline_shifts: float | None = None
+) -> dict[str, dict[str, float]]:
+    """Overlay the evaluation curves of several runs (one line per run, e.g. per seed).
+
+    Panels over learner updates: MPG gain (%), accel RMSE, shifts and the eval reward per step.
+    Returns each run's final and best row (gain, RMSE, shifts) for the spread table in the
+    docs. A run without ``curves.csv`` is an error naming it.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (
+        ("eval_mpg_gain_pct", "MPG vs baseline (%)"),
+        ("eval_accel_rmse", "accel RMSE (m/s²)"),
+        ("eval_shifts", "shifts"),
+        ("eval_reward_mean", "eval reward per step"),
+    )
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4))
+    summary: dict[str, dict[str, float]] = {}
+    for label, run_dir in runs.items():
+        csv_path = Path(run_dir) / "curves.csv"
+        if not csv_path.is_file():
+            raise FileNotFoundError(f"{csv_path}: no such file (run {label!r})")
+        rows = read_rows(csv_path)
+        x = [r["learner_updates"] for r in rows]
+        for ax, (col, name) in zip(axes, panels):
+            ax.plot(x, [r[col] for r in rows], marker=".", label=label)
+            best = [r for r in rows if r["is_best"]]
+            if best:
+                ax.plot(best[-1]["learner_updates"], best[-1][col], "k*", ms=10)
+            ax.set_xlabel("learner updates")
+            ax.set_title(name, fontsize=10)
+        last = rows[-1]
+        pick = next((r for r in reversed(rows) if r["is_best"]), last)
+        summary[label] = {
+            "final_updates": last["learner_updates"],
+            "final_gain_pct": last["eval_mpg_gain_pct"],
+            "final_rmse": last["eval_accel_rmse"],
+            "final_shifts": last["eval_shifts"],
+            "best_updates": pick["learner_updates"],
+            "best_gain_pct": pick["eval_mpg_gain_pct"],
+            "best_rmse": pick["eval_accel_rmse"],
+            "best_shifts": pick["eval_shifts"],
+        }
+    axes[0].axhline(0.0, color="grey", lw=0.8)
+    if baseline_shifts is not None:
+        axes[2].axhline(baseline_shifts, color="grey", lw=0.8, ls="--")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title + "  (★ = the run's pick)", fontsize=11)
+    fig.tight_layout()
+    png_path = Path(png_path)
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+    return summary

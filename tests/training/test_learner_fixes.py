@@ -156,3 +156,26 @@ def test_variants_are_seeded_scaled_and_keep_the_base_first():
     assert mix.name == "udds+aug2@7"
     assert np.array_equal(mix.speed_mps[: len(cyc.speed_mps)], cyc.speed_mps)
     assert augmented_mix(cyc, 0, seed=7) is cyc
+
+
+def test_seed_curves_overlay_writes_a_png_and_the_spread(tmp_path):
+    from training.curves import CSV_COLUMNS, append_row, plot_seed_curves
+
+    runs = {}
+    for seed, gains in ((1, [-1.0, 0.5, 0.4]), (2, [-1.0, 0.2, 0.3])):
+        d = tmp_path / f"s{seed}"
+        d.mkdir()
+        for i, g in enumerate(gains):
+            row = {c: 0.0 for c in CSV_COLUMNS}
+            row.update(
+                learner_updates=500 * i, eval_mpg_gain_pct=g, eval_shifts=300, is_best=int(i == 1)
+            )
+            append_row(d / "curves.csv", row)
+        runs[f"seed {seed}"] = d
+    png = tmp_path / "seeds.png"
+    summary = plot_seed_curves(runs, png, "test", baseline_shifts=445)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert summary["seed 1"]["final_gain_pct"] == 0.4
+    assert summary["seed 1"]["best_gain_pct"] == 0.5 and summary["seed 1"]["best_updates"] == 500
+    with pytest.raises(FileNotFoundError, match="nope"):
+        plot_seed_curves({"x": tmp_path / "nope"}, png)
