@@ -186,20 +186,26 @@ def baseline_gear_command(
     spec: VehicleSpec,
     engine_map: EngineMap,
     config: BaselineConfig,
+    shift_cost_gps: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Fuel-optimal shift command ``[N]`` int8 in {-1, 0, +1} (see the module docstring)."""
+    """Fuel-optimal shift command ``[N]`` int8 in {-1, 0, +1} (see the module docstring).
+
+    ``shift_cost_gps`` (``[N]``, optional) overrides ``config.shift_cost_gps`` per truck, so a
+    sweep of q_c drives all its trucks in one batch (``plant_sim.baseline_sweep``)."""
     g = np.asarray(gear, dtype=np.int64)
     commands = np.array([0, -1, 1], dtype=np.int64)  # hold first: argmin ties go to hold
     candidates = np.clip(g[:, None] + commands[None, :], 1, spec.drivetrain.num_gears)
     option = evaluate_gears(speed_mps, accel_des_mps2, grade_rad, candidates, spec, engine_map)
+    q_c = config.shift_cost_gps if shift_cost_gps is None else shift_cost_gps
+    q_c = np.asarray(q_c, dtype=np.float64).reshape(-1, 1)  # [1, 1] or [N, 1]
     if config.shift_cost_mode == "signed":
-        shift_cost = config.shift_cost_gps * commands
+        shift_cost = q_c * commands[None, :]
     else:
-        shift_cost = config.shift_cost_gps * np.abs(commands)
+        shift_cost = q_c * np.abs(commands)[None, :]
     short = option.shortfall_wheel_torque_nm
     cost = (
         option.fuel_rate_gps
-        + shift_cost[None, :]
+        + shift_cost
         + np.where(short > 0.0, config.undeliverable_penalty_gps + short, 0.0)
     )
     mask = np.asarray(gear_mask, dtype=bool)[:, [1, 0, 2]]

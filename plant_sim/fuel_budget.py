@@ -95,3 +95,61 @@ def same_motion_ceiling(budget: FuelBudget, bsfc_min_g_per_kwh: float) -> float:
     """Lowest fuel (g) for the same positive engine work: all of it at the best BSFC, plus the
     standstill idle fuel, nothing burnt elsewhere. The MPG ceiling is distance / this."""
     return budget.positive_work_kwh * bsfc_min_g_per_kwh + budget.standstill_fuel_g
+
+
+@dataclass(frozen=True)
+class SameMotionCeiling:
+    """The MPG ceiling of a cycle for the baseline's motion (see :func:`same_motion_ceiling`)."""
+
+    baseline_mpg: float
+    mpg: float
+    """Distance / (positive engine work x best BSFC + standstill idle fuel)."""
+    gain_pct: float
+    """The ceiling over the baseline, in %."""
+    fuel_g: float
+    best_bsfc_g_per_kwh: float
+    budget: FuelBudget
+
+    def to_json(self) -> dict:
+        """Plain dict (the budget nested)."""
+        out = asdict(self)
+        out["budget"] = self.budget.to_json()
+        return out
+
+
+def same_motion_ceiling_of_run(
+    trace: dict[str, np.ndarray],
+    baseline_mpg: float,
+    period_s: float,
+    wheel_radius_m: float,
+    engine_map: EngineMap,
+    bsfc_min_g_per_kwh: float | None = None,
+) -> SameMotionCeiling:
+    """The same-motion ceiling of a baseline run (its trace and MPG), as an MPG.
+
+    The distance is the run's, so the ceiling MPG is the baseline's times its fuel over the
+    ceiling fuel. ``bsfc_min_g_per_kwh`` (from :func:`best_bsfc`) saves the map search when
+    several cycles share a map."""
+    budget = fuel_budget(trace, period_s, wheel_radius_m)
+    if bsfc_min_g_per_kwh is None:
+        bsfc_min_g_per_kwh = best_bsfc(engine_map)[0]
+    fuel = same_motion_ceiling(budget, bsfc_min_g_per_kwh)
+    ratio = budget.total_fuel_g / fuel if fuel > 0 else math.nan
+    return SameMotionCeiling(
+        baseline_mpg=float(baseline_mpg),
+        mpg=float(baseline_mpg * ratio),
+        gain_pct=float(100.0 * (ratio - 1.0)),
+        fuel_g=float(fuel),
+        best_bsfc_g_per_kwh=float(bsfc_min_g_per_kwh),
+        budget=budget,
+    )
+
+
+def headroom_share_pct(mpg: float, baseline_mpg: float, ceiling_mpg: float) -> float:
+    """Share of the baseline→ceiling headroom a controller captured, in %:
+    100 (MPG − MPG_base) / (MPG_ceiling − MPG_base). NaN when there is no headroom; above 100
+    means the motion changed (less engine work than the baseline's), below 0 a loss."""
+    room = ceiling_mpg - baseline_mpg
+    if not (math.isfinite(room) and room > 0 and math.isfinite(mpg)):
+        return math.nan
+    return 100.0 * (mpg - baseline_mpg) / room
