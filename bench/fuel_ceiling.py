@@ -34,7 +34,7 @@ import numpy as np
 
 from controller.baseline import BaselineController, baseline_wheel_torque_nm
 from controller.policy_api import OBS_ACCEL_DES, OBS_GEAR, OBS_SPEED
-from plant_sim.fuel_budget import best_bsfc, fuel_budget, same_motion_ceiling
+from plant_sim.fuel_budget import best_bsfc, same_motion_ceiling_of_run
 from plant_sim.params import PlantParams
 from plant_sim.rollout import run_dp, run_policy
 
@@ -98,12 +98,14 @@ def analyse(cycle: str, params: PlantParams) -> dict:
     """Budget, ceiling, DP and probes of one cycle."""
     spec = params.vehicle
     base = run_policy(BaselineController(spec=spec), cycle, params)
-    budget = fuel_budget(base.trace, params.control_period_s, spec.wheel_radius_m)
     from controller.engine_map import load_engine_map
 
-    bsfc_min, at_rpm, at_nm = best_bsfc(load_engine_map())
-    ceiling_g = same_motion_ceiling(budget, bsfc_min)
+    emap = load_engine_map()
+    bsfc_min, at_rpm, at_nm = best_bsfc(emap)
     mpg_base = base.metrics.mpg
+    ceiling = same_motion_ceiling_of_run(
+        base.trace, mpg_base, params.control_period_s, spec.wheel_radius_m, emap, bsfc_min
+    )
     rows = [_row("baseline", base.metrics, mpg_base)]
     rows.append(_row("DP shifting (oracle)", run_dp(cycle, params).metrics, mpg_base))
     for label, kw in PROBES:
@@ -111,9 +113,10 @@ def analyse(cycle: str, params: PlantParams) -> dict:
         rows.append(_row(label, m, mpg_base))
     return {
         "cycle": cycle,
-        "budget": budget.to_json(),
+        "budget": ceiling.budget.to_json(),
         "best_bsfc": {"g_per_kwh": bsfc_min, "speed_rpm": at_rpm, "torque_nm": at_nm},
-        "ceiling_gain_pct": 100.0 * (budget.total_fuel_g / ceiling_g - 1.0),
+        "ceiling_gain_pct": ceiling.gain_pct,
+        "ceiling_mpg": ceiling.mpg,
         "rows": rows,
     }
 
@@ -137,7 +140,10 @@ def _print(res: dict) -> None:
         f"g/kWh (map best {bb['g_per_kwh']:.1f} g/kWh at {bb['speed_rpm']:.0f} rpm / "
         f"{bb['torque_nm']:.0f} N·m); brake energy at the wheels {b['brake_energy_kwh']:.2f} kWh"
     )
-    print(f"same-motion ceiling (all work at the best BSFC): {res['ceiling_gain_pct']:+.2f} % MPG")
+    print(
+        f"same-motion ceiling (all work at the best BSFC): {res['ceiling_mpg']:.3f} MPG, "
+        f"{res['ceiling_gain_pct']:+.2f} %"
+    )
     print(f"{'controller':<22} {'MPG':>7} {'gain %':>8} {'RMSE':>6} {'shifts':>6} {'coll':>4}")
     for r in res["rows"]:
         print(

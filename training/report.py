@@ -193,6 +193,7 @@ def _sweep_row(point: Any, base_mpg: float, ceiling_mpg: float) -> dict[str, Any
         "collisions": int(m.collisions),
         "fuel_kg": float(m.fuel_kg),
         "min_gap_m": _json_num(float(m.min_gap_m)),
+        "batch_wall_time_s": float(point.wall_time_s),
     }
 
 
