@@ -375,7 +375,9 @@ def _pct(v: float | None, digits: int = 2) -> str:
 
 
 def _share(v: float | None) -> str:
-    return "—" if v is None or not math.isfinite(v) else f"{v:.0f} %"
+    if v is None or not math.isfinite(v):
+        return "—"
+    return f"{0.0 if abs(v) < 0.05 else v:.1f} %"  # no "-0.0 %"
 
 
 def _markdown(doc: dict[str, Any], rows: dict[str, dict[str, ReportRow]]) -> str:
@@ -609,6 +611,14 @@ def _plot_bsfc(path: Path, cycle: str, results: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+def _one_digit(x: float) -> int:
+    """``x`` rounded to one significant digit (legend marker sizes: 100, 300, 600 shifts)."""
+    if x < 1:
+        return 1
+    mag = 10 ** math.floor(math.log10(x))
+    return int(round(x / mag) * mag)
+
+
 def _pareto_yscale(ax: Any, rows: dict, sweep: list, seeds: dict, cycle: str) -> None:
     """Symmetric-log gain axis when the q_c sweep reaches far beyond the other points.
 
@@ -628,15 +638,23 @@ def _pareto_yscale(ax: Any, rows: dict, sweep: list, seeds: dict, cycle: str) ->
 
         lo, hi = min([*near, *far]), max([*near, *far])
         ax.set_yscale("symlog", linthresh=1.0, linscale=1.5)
-        ticks = [t for t in (-50, -20, -10, -5, -2, -1, -0.5, 0, 0.5, 1, 2, 5, 10, 20, 50)
-                 if lo - 1 <= t <= hi + 1]  # fmt: skip
+        candidates = (-100, -10, -5, -1, -0.5, 0, 0.5, 1, 5, 10, 100)
+        ticks = {t for t in candidates if lo <= t <= hi}
+        if 2 <= hi < 5:
+            ticks.add(2)  # no +5 tick: +2 marks the logarithmic part
+        if -5 < lo <= -2:
+            ticks.add(-2)
+        ticks = sorted(ticks)
         ax.yaxis.set_major_locator(FixedLocator(ticks))
         ax.yaxis.set_minor_locator(FixedLocator([]))
         ax.yaxis.set_major_formatter(
             FuncFormatter(lambda v, _pos: f"{v:+g}".replace("-", "\N{MINUS SIGN}") if v else "0")
         )
-        ax.set_ylim(lo - 0.15 * abs(lo) - 0.2, hi + 0.15 * abs(hi) + 0.2)
-        ax.set_ylabel("MPG gain vs baseline [%] (linear within ±1 %)")
+        tr = ax.yaxis.get_transform()  # pad by 8 % of the height as drawn, not in data units
+        lo_t, hi_t = tr.transform([lo, hi])
+        pad = 0.08 * (hi_t - lo_t)
+        ax.set_ylim(*tr.inverted().transform([lo_t - pad, hi_t + pad]))
+        ax.set_ylabel("MPG gain vs baseline [%] (linear in ±1 %)")
 
 
 def _plot_pareto(path: Path, doc: dict[str, Any]) -> None:
@@ -664,7 +682,7 @@ def _plot_pareto(path: Path, doc: dict[str, Any]) -> None:
 
     ncols = min(len(cycles), 2)
     nrows = math.ceil(len(cycles) / ncols)
-    legend_w = 3.4  # inches right of the panels
+    legend_w = 3.0  # inches right of the panels
     fig_w = 6.0 * ncols + legend_w
     fig, axes = plt.subplots(nrows, ncols, figsize=(fig_w, 4.4 * nrows + 0.6), squeeze=False)
     handles: dict[str, Any] = {}
@@ -681,6 +699,8 @@ def _plot_pareto(path: Path, doc: dict[str, Any]) -> None:
             )  # fmt: skip
             handles.setdefault("sweep", h)
             for p in sweep:
+                if p["shift_cost_gps"] == ref_q:
+                    continue  # the filled baseline point; the legend names its q_c
                 ax.annotate(
                     f"{p['shift_cost_gps']:g}", (p["accel_rmse"], p["mpg_pct_vs_baseline"]),
                     textcoords="offset points", xytext=(8, 6), fontsize=7, color="dimgray",
@@ -714,15 +734,15 @@ def _plot_pareto(path: Path, doc: dict[str, Any]) -> None:
             )  # fmt: skip
             handles.setdefault(f"seeds:{fam}", h)
         ax.axhline(0.0, color="lightgray", lw=0.8, zorder=0)
+        ax.set_ylabel("MPG gain vs baseline [%]")
         _pareto_yscale(ax, rows, sweep, doc["seeds"], cycle)
         ceil = doc["ceilings"][cycle]["gain_pct"]
         ax.set_title(f"{cycle}: same-motion ceiling {_pct(ceil)}", fontsize=10)
         ax.set_xlabel("accel RMSE [m/s²]")
-        ax.set_ylabel("MPG gain vs baseline [%]")
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(cycles) :]:
         ax.set_visible(False)
-    sizes = sorted({int(round(top * f, -1 if top >= 50 else 0)) for f in (0.25, 0.5, 1.0)})
+    sizes = sorted({_one_digit(top * f) for f in (0.25, 0.5, 1.0)})
     from matplotlib.lines import Line2D
 
     size_handles = [

@@ -124,7 +124,7 @@ def test_ceiling_column_and_headroom_share(seeded_report):
     md = (out / "table2.md").read_text()
     assert "## Headroom: baseline → same-motion ceiling" in md
     assert f"| user_slice | {base:.3f} | {ceil['mpg']:.3f} | {ceil['gain_pct']:+.2f} % |" in md
-    assert f"{rows['dp']['headroom_share_pct']:.0f} %" in md
+    assert f"{rows['dp']['headroom_share_pct']:.1f} %" in md
 
 
 def test_shift_cost_sweep_draws_the_baseline_family_in_a_pareto_png(seeded_report):
