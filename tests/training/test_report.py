@@ -191,6 +191,7 @@ def test_cli_takes_default_seed_files_and_shift_costs(tmp_path, monkeypatch, cap
     seeds = _seed_files(tmp_path / "policies" / "seeds", "rl_a", (4, 5))
     monkeypatch.chdir(tmp_path)
     code = main(["--out", "o", "--cycle", str(csv), "--no-dp", "--no-progress",
+                 "--policy-a", str(seeds[0]), "--policy-b", str(seeds[1]),
                  "--shift-costs", "0", "0.08", "0.32"])  # fmt: skip
     assert code == 0
     captured = capsys.readouterr()
