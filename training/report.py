@@ -867,12 +867,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ecoshift report: error: {exc}", file=sys.stderr)
         return 2
     policies: dict[str, Path] = {}
+    notes: list[str] = []  # printed once every input has passed, so a failure is one line
     for key, given in (("rl_a", args.policy_a), ("rl_b", args.policy_b)):
         # the shipped files are found wherever the command runs (one rule with demo/evaluate)
         path = resolve_policy_path(given if given is not None else f"{key}.onnx")
         if given is None and not path.is_file():
-            print(f"ecoshift report: note: no shipped {key}.onnx, leaving out {_label(key)}",
-                  file=sys.stderr)  # fmt: skip
+            notes.append(f"no shipped {key}.onnx, leaving out {_label(key)}")
             continue
         try:
             policies[key] = check_policy_file(path)  # refused before anything runs
@@ -888,10 +888,8 @@ def main(argv: list[str] | None = None) -> int:
         if found:
             seeds[fam] = found
         else:
-            print(
-                f"ecoshift report: note: no {SEED_FAMILIES[fam]}, no seed spread for {_label(fam)}",
-                file=sys.stderr,
-            )
+            notes.append(f"no {SEED_FAMILIES[fam]}, no seed spread for {_label(fam)}")
+    costs = DEFAULT_SHIFT_COSTS_GPS if args.shift_costs is None else tuple(args.shift_costs)
     try:
         if plus is not None:
             policies["rl_a_plus"] = check_policy_file(plus)
@@ -901,10 +899,14 @@ def main(argv: list[str] | None = None) -> int:
                     check_policy_file(p)
                 except PolicyError as exc:
                     raise PolicyError(f"{_label(fam)} seed policy: {exc}") from exc
-    except PolicyError as exc:
+        for q in costs:
+            if not (math.isfinite(q) and q >= 0):
+                raise ValueError(f"--shift-costs: q_c must be a finite number >= 0 g/s, got {q!r}")
+    except (PolicyError, ValueError) as exc:
         print(f"ecoshift report: error: {exc}", file=sys.stderr)
         return 2
-    costs = DEFAULT_SHIFT_COSTS_GPS if args.shift_costs is None else tuple(args.shift_costs)
+    for note in notes:
+        print(f"ecoshift report: note: {note}", file=sys.stderr)
     try:
         doc = build_report(
             args.out,

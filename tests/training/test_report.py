@@ -180,10 +180,16 @@ def test_missing_seed_file_is_one_clear_line(tmp_path, capsys):
                  "--seeds-a", str(good), str(missing), "--no-progress"])  # fmt: skip
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len([ln for ln in err if "error" in ln]) == 1, err
-    assert str(missing) in err[-1] and "RL A seed policy" in err[-1]
-    assert "Traceback" not in "\n".join(err)
+    assert len(err) == 1, err  # no notes about other inputs beside the error
+    assert err[0].startswith("ecoshift report: error: RL A seed policy: ")
+    assert str(missing) in err[0] and "no such policy file" in err[0]
     assert not out.exists()  # refused before any work
+    code = main(["--out", str(out), "--cycle", str(csv), "--shift-costs", "0.08", "-1"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["ecoshift report: error: --shift-costs: q_c must be a finite number >= 0 g/s, "
+                   "got -1.0"]  # fmt: skip
+    assert not out.exists()
 
 
 def test_cli_takes_default_seed_files_and_shift_costs(tmp_path, monkeypatch, capsys):
