@@ -13,13 +13,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.baseline import BaselineConfig, BaselineController  # noqa: E402
-from plant_sim.cycles import load_cycle  # noqa: E402
-from plant_sim.dp import DpGearPolicy  # noqa: E402
-from plant_sim.env import VecPlantEnv  # noqa: E402
-from plant_sim.metrics import metrics_from_state  # noqa: E402
-from plant_sim.params import PlantParams  # noqa: E402
-from plant_sim.rollout import make_policy, plan_dp  # noqa: E402
+from controller.baseline import BaselineConfig, BaselineController
+from plant_sim.cycles import load_cycle
+from plant_sim.dp import DpGearPolicy
+from plant_sim.env import VecPlantEnv
+from plant_sim.metrics import metrics_from_state
+from plant_sim.params import PlantParams
+from plant_sim.rollout import make_policy, plan_dp
 
 
 def run(policy, cycle, params, k: int = 1):
