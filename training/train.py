@@ -810,7 +810,9 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             obs, mask = obs2, info2["gear_mask"]
             env_steps += 1
             if (
-                len(replay) >= preset.replay.min_transitions_to_learn
+                len(replay) + (0 if base_replay is None else len(base_replay))
+                >= preset.replay.min_transitions_to_learn
+                and len(replay) >= 1  # the learner's own data has begun
                 and env_steps % loop.env_steps_per_update == 0
             ):
                 frozen = learner.num_updates < loop.critic_warmup_updates

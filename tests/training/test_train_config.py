@@ -44,7 +44,7 @@ def test_cpu_preset_keeps_the_algorithm_and_shrinks_the_batch():
 
 
 def test_unknown_preset_lists_known_ones():
-    with pytest.raises(ValueError, match=r"\['cpu', 'paper'\]"):
+    with pytest.raises(ValueError, match=r"\['cpu', 'paper', 'smoke'\]"):
         get_preset("gpu")
 
 
