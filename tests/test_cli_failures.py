@@ -157,7 +157,7 @@ def test_help_texts_have_no_restructuredtext_markup(name, capsys):
     assert text.startswith("usage: ecoshift ")
     assert "``" not in text and ":class:" not in text and ":func:" not in text
     if name == "demo":
-        assert "(default: ftp_hudds)" in text
+        assert "(default: ftp_hudds)" in " ".join(text.split())
 
 
 def test_debug_shows_the_traceback(tmp_path):

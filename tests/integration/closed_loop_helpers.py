@@ -66,6 +66,26 @@ def run_plant(url: str, cycle: str, out_json: Path, *extra: str, timeout: float 
     return json.loads(out_json.read_text())
 
 
+def wait_until_listening(plant: subprocess.Popen) -> None:
+    """Block until a plant process (stdout piped) has opened the bus and waits for the
+    controller: it prints "ecoshift plant: bus ..." then. A controller with ``--idle-exit S``
+    started after this gets the plant's first frames within a period or two, however long the
+    plant's own start-up took on a loaded machine."""
+    line = plant.stdout.readline()
+    assert line.startswith("ecoshift plant: bus "), line + (plant.stderr.read() or "")
+
+
+def start_plant(url: str, cycle: str, out_json: Path, *extra: str) -> subprocess.Popen:
+    """``ecoshift plant`` in the background, returned once it listens on the bus."""
+    plant = subprocess.Popen(
+        cli("plant", "-i", "remote", "-c", url, "--cycle", cycle, "--json", str(out_json),
+            "--no-progress", *extra),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    wait_until_listening(plant)
+    return plant
+
+
 def metrics(plant_json: dict) -> dict:
     (name,) = plant_json["cycles"]
     return plant_json["cycles"][name]

@@ -17,7 +17,9 @@ from closed_loop_helpers import (
     metrics,
     run_plant,
     start_controller,
+    start_plant,
     wait_for_controlled_periods,
+    wait_until_listening,
     write_short_cycle,
 )
 
@@ -120,7 +122,6 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
 def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path):
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     with can.Bus(interface="remote", channel=hub_url) as spy:
-        # the plant first: --idle-exit also counts from the controller's start-up
         plant = subprocess.Popen(
             cli(
                 "plant",
@@ -139,6 +140,7 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             stderr=subprocess.PIPE,
             text=True,
         )
+        wait_until_listening(plant)  # --idle-exit also counts from the controller's start-up
         ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
@@ -275,13 +277,17 @@ def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_p
     from closed_loop_helpers import write_tiny_cycle
 
     cycle = str(write_tiny_cycle(tmp_path / "tiny.csv"))
+    # the plant listens first: --idle-exit also counts from the controller's start-up
+    plant_proc = start_plant(
+        hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30", "--realtime"
+    )
     ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
     flood = subprocess.Popen(
         [sys.executable, "-c", FLOOD, hub_url, "30"], stdout=subprocess.PIPE, text=True
     )
-    plant = run_plant(
-        hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30", "--realtime"
-    )
+    p_out, p_err = plant_proc.communicate(timeout=300)
+    assert plant_proc.returncode == 0, p_out + p_err
+    plant = json.loads((tmp_path / "plant.json").read_text())
     out, err = ctl.communicate(timeout=60)
     flooded = int(flood.communicate(timeout=60)[0].strip())
     assert ctl.returncode == 0, out + err
