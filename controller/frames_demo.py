@@ -89,13 +89,21 @@ def _fmt_value(v) -> str:
     )
 
 
-def receive_and_print(bus, codec: Codec, expected: int, timeout_s: float = 10.0) -> int:
-    """Receive until the end marker; print each frame. Returns the number of frames seen."""
+def receive_and_print(
+    bus, codec: Codec, expected: int, timeout_s: float = 10.0, sender=None
+) -> int:
+    """Receive until the end marker; print each frame. Returns the number of frames seen.
+
+    Waits ``timeout_s``, and for as long as the ``sender`` process (a ``Popen``) still runs, up
+    to 120 s: a sender that starts slowly on a loaded machine is not a lost frame."""
     tp = BamReassembler()
     seen = 0
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline = start + timeout_s
     print(f"{'frame':<8} {'ID':<11} decoded")
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline or (
+        sender is not None and sender.poll() is None and time.monotonic() < start + 120
+    ):
         msg = bus.recv(0.5)
         if msg is None:
             continue
@@ -162,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 str(args.channel),
             ]
             sender = subprocess.Popen(cmd)
-            seen = receive_and_print(bus, codec, expected)
+            seen = receive_and_print(bus, codec, expected, sender=sender)
             rc = sender.wait(30)
     finally:
         if hub is not None:
