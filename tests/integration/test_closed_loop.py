@@ -141,7 +141,7 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             text=True,
         )
         wait_until_listening(plant)  # --idle-exit also counts from the controller's start-up
-        ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
+        ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "8")
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
         t_end = time.monotonic() + 30
@@ -281,7 +281,7 @@ def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_p
     plant_proc = start_plant(
         hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30", "--realtime"
     )
-    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "2")
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "8")
     flood = subprocess.Popen(
         [sys.executable, "-c", FLOOD, hub_url, "30"], stdout=subprocess.PIPE, text=True
     )
