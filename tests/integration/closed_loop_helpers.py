@@ -66,13 +66,19 @@ def run_plant(url: str, cycle: str, out_json: Path, *extra: str, timeout: float 
     return json.loads(out_json.read_text())
 
 
-def wait_until_listening(plant: subprocess.Popen) -> None:
-    """Block until a plant process (stdout piped) has opened the bus and waits for the
-    controller: it prints "ecoshift plant: bus ..." then. A controller with ``--idle-exit S``
-    started after this gets the plant's first frames within a period or two, however long the
-    plant's own start-up took on a loaded machine."""
+def wait_until_listening(plant: subprocess.Popen, url: str, timeout: float = 120) -> None:
+    """Block until a plant process waiting for its controller sends its start-up bursts on the
+    hub at ``url`` (it repeats them until a controller answers). A controller with
+    ``--idle-exit S`` started after this gets frames at once, however long the plant's own
+    start-up took on a loaded machine."""
     line = plant.stdout.readline()
     assert line.startswith("ecoshift plant: bus "), line + (plant.stderr.read() or "")
+    deadline = time.monotonic() + timeout
+    with can.Bus(interface="remote", channel=url) as spy:
+        while time.monotonic() < deadline and plant.poll() is None:
+            if spy.recv(0.5) is not None:
+                return
+    raise AssertionError(f"the plant sent nothing within {timeout} s (exit {plant.poll()})")
 
 
 def start_plant(url: str, cycle: str, out_json: Path, *extra: str) -> subprocess.Popen:
@@ -82,7 +88,7 @@ def start_plant(url: str, cycle: str, out_json: Path, *extra: str) -> subprocess
             "--no-progress", *extra),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    wait_until_listening(plant)
+    wait_until_listening(plant, url)
     return plant
 
 

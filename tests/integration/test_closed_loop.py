@@ -140,7 +140,7 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             stderr=subprocess.PIPE,
             text=True,
         )
-        wait_until_listening(plant)  # --idle-exit also counts from the controller's start-up
+        wait_until_listening(plant, hub_url)  # --idle-exit counts from the controller start-up
         ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "8")
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
