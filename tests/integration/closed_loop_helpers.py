@@ -66,6 +66,32 @@ def run_plant(url: str, cycle: str, out_json: Path, *extra: str, timeout: float 
     return json.loads(out_json.read_text())
 
 
+def wait_until_listening(plant: subprocess.Popen, url: str, timeout: float = 120) -> None:
+    """Block until a plant process waiting for its controller sends its start-up bursts on the
+    hub at ``url`` (it repeats them until a controller answers). A controller with
+    ``--idle-exit S`` started after this gets frames at once, however long the plant's own
+    start-up took on a loaded machine."""
+    line = plant.stdout.readline()
+    assert line.startswith("ecoshift plant: bus "), line + (plant.stderr.read() or "")
+    deadline = time.monotonic() + timeout
+    with can.Bus(interface="remote", channel=url) as spy:
+        while time.monotonic() < deadline and plant.poll() is None:
+            if spy.recv(0.5) is not None:
+                return
+    raise AssertionError(f"the plant sent nothing within {timeout} s (exit {plant.poll()})")
+
+
+def start_plant(url: str, cycle: str, out_json: Path, *extra: str) -> subprocess.Popen:
+    """``ecoshift plant`` in the background, returned once it listens on the bus."""
+    plant = subprocess.Popen(
+        cli("plant", "-i", "remote", "-c", url, "--cycle", cycle, "--json", str(out_json),
+            "--no-progress", *extra),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    wait_until_listening(plant, url)
+    return plant
+
+
 def metrics(plant_json: dict) -> dict:
     (name,) = plant_json["cycles"]
     return plant_json["cycles"][name]
