@@ -1,8 +1,8 @@
 """``ecoshift decode`` and ``ecoshift plot`` (entries ``decode_main`` / ``plot_main``).
 
 Exit codes: 0 done (bad records and unknown IDs are reported, not fatal, unless
-``--strict``), 1 ``--strict`` and something was not decoded, 2 bad arguments or an unreadable
-file (the message names it).
+``--strict``), 1 nothing at all decoded (unless ``--allow-empty``) or ``--strict`` and something
+was not decoded, 2 bad arguments or an unreadable file (the message names it).
 """
 
 from __future__ import annotations
@@ -25,6 +25,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--dbc", default=None, help="DBC file (any DBC, J1939 or not); default: the ecoshift DBC"
+    )
+    p.add_argument(
+        "--strict-dbc",
+        action="store_true",
+        help="refuse a DBC that loads only by ignoring entries CANdb++ accepts (VAL_ of "
+        "undefined signals, DLC-0 pseudo-messages such as VECTOR__INDEPENDENT_SIG_MSG); by "
+        "default they are ignored with a one-line warning",
     )
     p.add_argument(
         "--match",
@@ -74,7 +81,22 @@ def _options(args, messages=None):
         asc_absolute=args.asc_absolute,
         progress=args.progress,
         channel=args.channel,
+        strict_dbc=args.strict_dbc,
     )
+
+
+def _load_dbc(args, prog: str):
+    """Load ``--dbc`` (tolerant unless --strict-dbc); warn in one line about what was ignored."""
+    from canlog import dbcload
+
+    path = args.dbc or layout.default_dbc_path()
+    db, report = dbcload.load(path, strict=args.strict_dbc)
+    if report:
+        print(
+            f"{prog}: warning: {path}: ignored {report.describe()} (--strict-dbc refuses this)",
+            file=sys.stderr,
+        )
+    return path, db, report
 
 
 def decode_parser() -> argparse.ArgumentParser:
@@ -141,6 +163,12 @@ def decode_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="exit 1 if any bad record, unknown ID or wrong-length frame was seen",
     )
+    p.add_argument(
+        "--allow-empty",
+        action="store_true",
+        help="exit 0 even when no frame at all was decoded (default: exit 1, it usually means "
+        "a wrong DBC or a file that is not a CAN log)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="do not print the summary")
     return p
 
@@ -154,7 +182,7 @@ def decode_main(argv: list[str] | None = None) -> int:
         tuple(m.strip() for m in args.messages.split(",") if m.strip()) if args.messages else None
     )
     try:
-        dbc = args.dbc or layout.default_dbc_path()
+        dbc, db, report = _load_dbc(args, "ecoshift decode")
         out_sinks = []
         if args.output:
             fmt, base = sinks.output_paths(args.output, args.format, args.wide)
@@ -167,7 +195,9 @@ def decode_main(argv: list[str] | None = None) -> int:
                 )
         elif args.wide:
             raise ValueError("--wide needs -o NAME.parquet or NAME.csv")
-        summary = pipeline.decode_logs(args.logs, dbc, out_sinks, _options(args, messages))
+        summary = pipeline.decode_logs(args.logs, db, out_sinks, _options(args, messages))
+        summary.dbc = str(dbc)
+        summary.dbc_ignored = report or None
     except (ValueError, FileNotFoundError, sources.LogFormatError, layout.LayoutError) as exc:
         print(f"ecoshift decode: error: {exc}", file=sys.stderr)
         return 2
@@ -175,6 +205,14 @@ def decode_main(argv: list[str] | None = None) -> int:
         print(summary.render())
     if args.summary_json:
         summary.write_json(args.summary_json)
+    if summary.decoded_frames == 0 and not args.allow_empty:
+        print(
+            f"ecoshift decode: error: nothing decoded ({summary.frames} frames, "
+            f"{summary.bad_count} bad records, {summary.unknown_frames} with unknown IDs); "
+            "--allow-empty accepts this",
+            file=sys.stderr,
+        )
+        return 1
     if args.strict:
         wrong = sum(sum(m.wrong_length.values()) for m in summary.messages.values())
         if summary.bad_count or summary.unknown_frames or wrong or summary.unsupported:
@@ -214,8 +252,7 @@ def plot_main(argv: list[str] | None = None) -> int:
     pipeline.tune_malloc()
     names = [n.strip() for s in args.signal for n in s.split(",") if n.strip()]
     try:
-        dbc = args.dbc or layout.default_dbc_path()
-        db = layout.load_database(dbc, strict=False)
+        _, db, _ = _load_dbc(args, "ecoshift plot")
         probe = pipeline.Decoder(db, pipeline.DecodeOptions(match=args.match))
         refs = plot.resolve_signals(names, probe.decoders)
         messages = tuple(sorted({r.message for r in refs}))

@@ -7,7 +7,6 @@ row groups. numpy releases the GIL in its loops, so two worker threads use both 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -19,7 +18,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from canlog import matching, sources
+from canlog import dbcload, matching, sources
 from canlog.decoded import MessageChunk, MessageTable
 from canlog.frames import KIND_ERROR, KIND_REMOTE, FrameBatch
 from canlog.summary import DecodeSummary, FileStats, MessageStats
@@ -48,6 +47,9 @@ class DecodeOptions:
     """ASC: add the header's start time (python-can's ``relative_timestamp=False``)."""
     progress: bool | None = None
     """tqdm bar on stderr; None: only for inputs over 64 MB on a terminal."""
+    strict_dbc: bool = False
+    """Refuse a DBC that loads only by ignoring entries (unused ``VAL_``, DLC-0
+    pseudo-messages; ``canlog.dbcload``) and use cantools' strict checks."""
 
     def __post_init__(self) -> None:
         if self.match is not None and self.match not in matching.MATCH_MODES:
@@ -69,6 +71,8 @@ class ChunkResult:
     messages: dict[str, MessageChunk] = field(default_factory=dict)
     frames_by_message: dict[str, int] = field(default_factory=dict)
     wrong_length: dict[str, Counter] = field(default_factory=dict)
+    padded: dict[str, int] = field(default_factory=dict)
+    """J1939 frames shorter than their >8-byte DBC message, decoded padded with 0xFF."""
     status: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
     sa_counts: dict[str, np.ndarray] = field(default_factory=dict)
     batch: FrameBatch | None = None
@@ -178,17 +182,36 @@ class Decoder:
             msg = dec.msg
             res.frames_by_message[msg.name] = int(idx.shape[0])
             lengths = batch.length[idx]
-            good = lengths >= msg.length if self.options.accept_long_frames else None
             exact = lengths == msg.length
+            short = None
             if not exact.all():
-                wrong = lengths[~exact]
-                res.wrong_length[msg.name] = Counter(
-                    {int(v): int(c) for v, c in enumerate(np.bincount(wrong)) if c}
-                )
-                idx = idx[good if good is not None else exact]
+                ok = lengths >= msg.length if self.options.accept_long_frames else exact
+                if msg.j1939 and msg.length > 8:
+                    # J1939 multi-packet PGs (DM1...) are variable length: a single frame or a
+                    # shorter transfer carries the first bytes, the rest is "not available"
+                    short = lengths < msg.length
+                    if short.any():
+                        res.padded[msg.name] = int(np.count_nonzero(short))
+                        ok = ok | short
+                    else:
+                        short = None
+                wrong = lengths[~(exact if short is None else exact | short)]
+                if wrong.shape[0]:
+                    res.wrong_length[msg.name] = Counter(
+                        {int(v): int(c) for v, c in enumerate(np.bincount(wrong)) if c}
+                    )
+                idx = idx[ok]
+                if short is not None:
+                    short = short[ok]
             if msg.name not in self.selected or not idx.shape[0]:
                 continue
             rows = dec.rows(batch.data, idx)
+            if short is not None:
+                sel = np.flatnonzero(short)
+                pad = np.arange(rows.shape[1])[None, :] >= batch.length[idx[sel]][:, None]
+                sub = rows[sel]
+                sub[pad] = 0xFF
+                rows[sel] = sub
             cols, status = dec.decode(rows)
             sa = da = None
             if msg.j1939:
@@ -287,12 +310,18 @@ def decode_logs(
     cannot be opened as its format (the message names it); bad lines and blocks inside a file
     are reported in the summary, never raised.
     """
-    db = dbc if hasattr(dbc, "messages") else layout.load_database(dbc, strict=False)
+    report = None
+    if hasattr(dbc, "messages"):
+        db = dbc
+    else:
+        db, report = dbcload.load(dbc, strict=options.strict_dbc)
     decoder = Decoder(db, options)
     sinks = sinks or []
     for s in sinks:
         s.open(decoder)
     summary = _new_summary(decoder, dbc)
+    if report:
+        summary.dbc_ignored = report
     paths = [str(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     for p in paths:
         sources.detect_format(p)
@@ -378,12 +407,14 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
         for s in sinks:
             s.write(res)
         return
-    if batch.relative_lines:
-        base = fstats.records
-        batch.bad = [
-            dataclasses.replace(b, line=b.line + base) if b.line is not None else b
-            for b in batch.bad
-        ]
+    base = fstats.records if batch.relative_lines else 0
+    if res.frames:
+        ts = batch.timestamp_s
+        back = int(np.count_nonzero(ts[1:] < ts[:-1]))
+        if fstats.last_ts is not None and ts[0] < fstats.last_ts:
+            back += 1
+        fstats.backwards += back
+        fstats.last_ts = float(ts[-1])
     summary.frames += res.frames
     summary.other_channel_frames += res.other_channel
     summary.remote_frames += res.remote
@@ -391,7 +422,7 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
     summary.unknown.update(res.unknown)
     summary.unsupported.update(res.unsupported)
     summary.channels.update(res.channels)
-    summary.add_bad(batch.bad)
+    summary.add_bad(batch.bad, base)
     fstats.records += batch.records
     fstats.frames += res.frames + res.other_channel
     fstats.bad += len(batch.bad)
@@ -408,6 +439,8 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
 def _merge_messages(res: ChunkResult, summary: DecodeSummary) -> None:
     for name, count in res.frames_by_message.items():
         summary.messages[name].frames += count
+    for name, count in res.padded.items():
+        summary.messages[name].padded += count
     for name, wrong in res.wrong_length.items():
         summary.messages[name].wrong_length.update(wrong)
     for name, chunk in res.messages.items():
@@ -446,6 +479,14 @@ def _progress_bar(paths: list[str], options: DecodeOptions):
 
 
 def _finish_notes(summary: DecodeSummary) -> None:
+    summary.check_timing()
+    back = [f for f in summary.files if f.backwards]
+    if back:
+        summary.notes.append(
+            "timestamps step backwards ("
+            + ", ".join(f"{Path(f.path).name}: {f.backwards} times" for f in back)
+            + "); frames are kept in file order"
+        )
     for m in summary.messages.values():
         if m.backwards:
             summary.notes.append(

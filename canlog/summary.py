@@ -7,7 +7,10 @@ what was not, and why.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -17,6 +20,10 @@ from controller import j1939
 
 MAX_BAD_KEPT = 200
 """Bad records kept with their text in the summary (all are counted)."""
+MIN_RATE_FRAMES = 10
+"""A message's rate is shown only from this many decoded frames (two frames say nothing)."""
+SAME_PERIOD = 0.05
+"""Relative tolerance for "these messages arrive at the same period" (lockstep detection)."""
 
 
 @dataclass
@@ -38,6 +45,11 @@ class MessageStats:
     max_gap_at_s: float | None = None
     late: int = 0
     backwards: int = 0
+    padded: int = 0
+    """J1939 frames shorter than a >8-byte DBC message (single-frame DM1...), decoded with the
+    missing bytes as 0xFF (not available)."""
+    period_samples: list = field(default_factory=list)
+    """(gaps, median gap) per chunk: the message's typical period in the log's time."""
     source_addresses: Counter = field(default_factory=Counter)
     nulls: dict[str, Counter] = field(default_factory=dict)
 
@@ -59,11 +71,27 @@ class MessageStats:
             if self.gap_limit_s is not None:
                 self.late += int(np.count_nonzero(gaps > self.gap_limit_s))
             self.backwards += int(np.count_nonzero(gaps < 0))
+            k = gaps.shape[0] // 2
+            self.period_samples.append((gaps.shape[0], float(np.partition(gaps, k)[k])))
         self.last_s = float(ts[-1])
 
     @property
+    def typical_period_s(self) -> float | None:
+        """Median gap (chunk medians weighted by their gaps); None under MIN_RATE_FRAMES."""
+        if self.decoded < MIN_RATE_FRAMES or not self.period_samples:
+            return None
+        samples = sorted(self.period_samples, key=lambda s: s[1])
+        half = sum(n for n, _ in samples) / 2
+        acc = 0
+        for n, med in samples:
+            acc += n
+            if acc >= half:
+                return med
+        return samples[-1][1]
+
+    @property
     def rate_hz(self) -> float | None:
-        if self.decoded < 2 or self.first_s is None or self.last_s is None:
+        if self.decoded < MIN_RATE_FRAMES or self.first_s is None or self.last_s is None:
             return None
         span = self.last_s - self.first_s
         return (self.decoded - 1) / span if span > 0 else None
@@ -85,7 +113,9 @@ class MessageStats:
             "max_gap_at_s": self.max_gap_at_s,
             "gap_limit_s": self.gap_limit_s,
             "gaps_over_limit": self.late,
+            "typical_period_s": self.typical_period_s,
             "timestamps_backwards": self.backwards,
+            "padded_short_frames": self.padded,
             "signals": self.signals,
             "nulls": {k: dict(v) for k, v in self.nulls.items() if v},
         }
@@ -104,6 +134,9 @@ class FileStats:
     frames: int = 0
     bad: int = 0
     skipped_records: int = 0
+    backwards: int = 0
+    """Times a frame's timestamp is earlier than the one before it (file order is kept)."""
+    last_ts: float | None = None
 
 
 @dataclass
@@ -133,12 +166,65 @@ class DecodeSummary:
     notes: list[str] = field(default_factory=list)
     elapsed_s: float = 0.0
     outputs: list[str] = field(default_factory=list)
+    dbc_ignored: object = None
+    """``canlog.dbcload.LoadReport`` of what loading the DBC ignored (None: nothing)."""
+    bad_by_kind: Counter = field(default_factory=Counter)
+    """Bad records by kind (the reason's first words, e.g. "32 data bytes")."""
+    timing_real_time: bool | None = None
+    """False when the log's timestamps do not follow the DBC cycle times as a real-time
+    recording would (a lockstep / simulated-time log): rates and gaps are then in log time
+    and "late" counts are not meaningful. None: not enough cyclic messages to tell."""
+    timing_note: str = ""
 
-    def add_bad(self, records) -> None:
+    def add_bad(self, records, line_base: int = 0) -> None:
+        """Count bad records; keep the first MAX_BAD_KEPT (their line numbers + ``line_base``)."""
         self.bad_count += len(records)
+        self.bad_by_kind.update(bad_kind(b.reason) for b in records)
         room = MAX_BAD_KEPT - len(self.bad)
         if room > 0:
-            self.bad.extend(records[:room])
+            keep = records[:room]
+            if line_base:
+                keep = [
+                    dataclasses.replace(b, line=b.line + line_base) if b.line is not None else b
+                    for b in keep
+                ]
+            self.bad.extend(keep)
+
+    def check_timing(self) -> None:
+        """Decide whether timestamps are real time: set ``timing_real_time`` / ``timing_note``.
+
+        A real-time log carries each cyclic message near its DBC cycle time, so messages with
+        different cycle times arrive at different periods. A lockstep log (the plant stamps
+        ``start + sim time``, one burst per control period) carries them all at the control
+        period. The log is called not real time when at least two messages whose DBC cycles
+        differ by 2x or more arrive at the same typical period (within SAME_PERIOD) that is
+        at least twice the faster one's cycle.
+        """
+        cyclic = [
+            (m.cycle_time_ms / 1000.0, m.typical_period_s, m.name)
+            for m in self.messages.values()
+            if m.cycle_time_ms and m.typical_period_s
+        ]
+        if len(cyclic) < 2:
+            self.timing_real_time = None
+            return
+        worst = None
+        for i, (ci, pi, ni) in enumerate(cyclic):
+            for cj, pj, nj in cyclic[i + 1 :]:
+                fast, slow = (ci, cj) if ci < cj else (cj, ci)
+                if slow < 2 * fast or abs(pi - pj) > SAME_PERIOD * max(pi, pj):
+                    continue
+                if pi >= 2 * fast and (worst is None or slow / fast > worst[0]):
+                    worst = (slow / fast, ni, nj, ci, cj, pi)
+        self.timing_real_time = worst is None
+        if worst is not None:
+            _, ni, nj, ci, cj, p = worst
+            self.timing_note = (
+                f"timestamps are not real time (lockstep or simulated-time log?): {ni} "
+                f"(DBC cycle {ci * 1e3:g} ms) and {nj} ({cj * 1e3:g} ms) both arrive every "
+                f"{p * 1e3:.4g} ms; rates and gaps are in log time and 'late' (gaps over the "
+                "DBC timeout) is not shown"
+            )
 
     @property
     def unknown_frames(self) -> int:
@@ -152,7 +238,9 @@ class DecodeSummary:
         return {
             "dbc": self.dbc,
             "match": self.match_mode,
-            "files": [vars(f) for f in self.files],
+            "files": [
+                {k: v for k, v in vars(f).items() if k != "last_ts"} for f in self.files
+            ],
             "frames": self.frames,
             "other_channel_frames": self.other_channel_frames,
             "decoded_frames": self.decoded_frames,
@@ -165,7 +253,11 @@ class DecodeSummary:
             "unsupported_message_frames": dict(self.unsupported),
             "skipped_messages": self.skipped_messages,
             "bad_records": self.bad_count,
+            "bad_records_by_kind": dict(self.bad_by_kind.most_common()),
             "bad_examples": [b.as_dict() for b in self.bad],
+            "dbc_ignored": self.dbc_ignored.as_dict() if self.dbc_ignored else None,
+            "timing_real_time": self.timing_real_time,
+            "timing_note": self.timing_note,
             "channels": dict(self.channels),
             "transport": {
                 "completed": {f"0x{k:05X}": v for k, v in self.transport_completed.items()},
@@ -199,10 +291,13 @@ class DecodeSummary:
             f"unknown {self.unknown_frames}, remote {self.remote_frames}, "
             f"error {self.error_frames}, bad records {self.bad_count}  (match: {self.match_mode})"
         )
+        if self.dbc_ignored:
+            lines.append(f"  DBC {self.dbc}: ignored {self.dbc_ignored.describe()}")
         for f in self.files:
+            back = f", timestamps step back {f.backwards} times" if f.backwards else ""
             lines.append(
                 f"  {f.path} [{f.format}]: {f.frames} frames, {f.bad} bad, "
-                f"{f.skipped_records} other records"
+                f"{f.skipped_records} other records{back}"
             )
         if len(self.channels) > 1:
             chans = ", ".join(f"{c or '?'}: {n}" for c, n in self.channels.most_common())
@@ -216,6 +311,11 @@ class DecodeSummary:
         if seen:
             lines.append("")
             lines.append(
+                "timing columns use the log's timestamps as wall time"
+                + (" (these are not; see the note below)" if self.timing_real_time is False else "")
+                + f"; rates need {MIN_RATE_FRAMES}+ frames"
+            )
+            lines.append(
                 f"{'message':<22}{'frames':>10}{'decoded':>10}{'rate Hz':>9}{'max gap s':>11}"
                 f"{'late':>7}{'bad DLC':>9}{'null %':>8}  SA"
             )
@@ -228,9 +328,10 @@ class DecodeSummary:
                     sas += ",..."
                 rate = f"{m.rate_hz:.1f}" if m.rate_hz else "-"
                 gap = f"{m.max_gap_s:.3f}" if m.decoded > 1 else "-"
+                late = "-" if self.timing_real_time is False or m.gap_limit_s is None else m.late
                 lines.append(
                     f"{m.name:<22}{m.frames:>10}{m.decoded:>10}{rate:>9}{gap:>11}"
-                    f"{m.late:>7}{sum(m.wrong_length.values()):>9}{null_pct:>8.1f}  {sas}"
+                    f"{late:>7}{sum(m.wrong_length.values()):>9}{null_pct:>8.1f}  {sas}"
                 )
             for m in seen:
                 if m.wrong_length:
@@ -239,6 +340,13 @@ class DecodeSummary:
                     lines.append(
                         f"  {m.name}: {n} frames not {m.length} bytes long were not decoded "
                         f"(length:frames {got})"
+                    )
+            for m in seen:
+                if m.padded:
+                    lines.append(
+                        f"  {m.name}: {m.padded} frames shorter than {m.length} bytes "
+                        "(J1939 single-frame form) decoded with the missing bytes as "
+                        "not available (0xFF)"
                     )
         if self.transport_completed or self.transport_aborted:
             done = ", ".join(f"PGN 0x{k:05X}: {v}" for k, v in self.transport_completed.items())
@@ -271,15 +379,48 @@ class DecodeSummary:
                 lines.append(f"  ... {len(self.unknown) - max_rows} more (see the JSON summary)")
         if self.bad_count:
             lines.append("")
-            lines.append(f"bad records: {self.bad_count} (not frames; first ones below)")
+            kinds = ", ".join(f"{k}: {n}" for k, n in self.bad_by_kind.most_common(8))
+            extra = len(self.bad_by_kind) - 8
+            more = f", ... {extra} more kinds" if extra > 0 else ""
+            lines.append(f"bad records: {self.bad_count} (not frames; by kind: {kinds}{more})")
             for b in self.bad[:max_rows]:
-                text = f"  | {b.text}" if b.text else ""
-                lines.append(f"  {b.where()}: {b.reason}{text}")
+                text = f"  | {printable(b.text)}" if b.text else ""
+                lines.append(f"  {printable(b.where())}: {printable(b.reason)}{text}")
+        if self.timing_note:
+            lines.append(f"note: {self.timing_note}")
         for note in self.notes:
             lines.append(f"note: {note}")
         for out in self.outputs:
             lines.append(f"wrote {out}")
         return "\n".join(lines)
+
+
+def printable(text: str, limit: int = 160) -> str:
+    """``text`` safe for a terminal: control and non-ASCII characters as escapes (``\\x1b``),
+    cut to ``limit`` characters. Bad-record excerpts come from binary garbage too."""
+    out = []
+    for ch in text:
+        o = ord(ch)
+        if 32 <= o < 127:
+            out.append(ch)
+        elif ch == "\t":
+            out.append("\\t")
+        elif o < 256:
+            out.append(f"\\x{o:02x}")
+        else:
+            out.append(ch.encode("unicode_escape").decode("ascii"))
+    s = "".join(out)
+    return s if len(s) <= limit else s[:limit] + "..."
+
+
+@functools.lru_cache(maxsize=4096)
+def bad_kind(reason: str) -> str:
+    """A bad record's kind for counting: its reason with numbers and quoted text generalised
+    ("39 data bytes is not a CAN or CAN FD length" -> "N data bytes is not a CAN or CAN FD
+    length"), so thousands of records sum up in a few lines."""
+    reason = re.sub(r"'(?:[^'\\]|\\.)*'|\"(?:[^\"\\]|\\.)*\"", "'...'", reason)
+    reason = re.sub(r"\b\d+\b", "N", reason)
+    return reason[:80]
 
 
 def _unknown_entry(ext: bool, cid: int, n: int) -> dict:

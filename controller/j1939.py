@@ -10,6 +10,7 @@ For PDU1 (PF < 240) the PS byte is a destination address and is not part of the 
 from __future__ import annotations
 
 import enum
+import re
 
 #: Preferred source addresses used on the ecoshift bus (J1939 table B2).
 SA_ENGINE = 0x00
@@ -102,7 +103,8 @@ def classify_raw(raw: int, length: int) -> Status:
     return Status.NOT_AVAILABLE if raw == (1 << length) - 1 else Status.ERROR
 
 
-#: Value-table names that mean "no value" rather than a named parameter-specific value.
+#: Value-table names that mean "no value" rather than a named parameter-specific value
+#: (kept for callers that look names up directly; :func:`classify_choice` is the full rule).
 CHOICE_STATUS = {
     "notavailable": Status.NOT_AVAILABLE,
     "takenoaction": Status.NOT_AVAILABLE,
@@ -112,10 +114,63 @@ CHOICE_STATUS = {
     "reserved": Status.RESERVED,
 }
 
+#: Phrases (in the name squeezed to lowercase letters and digits) that mean "no value":
+#: the J1939 "not available" / "don't care" states however a database spells them.
+NOT_AVAILABLE_PHRASES = (
+    "notavailable",
+    "unavailable",
+    "notavail",
+    "notsupported",
+    "unsupported",
+    "notinstalled",
+    "notapplicable",
+    "dontcare",
+    "donotcare",
+    "takenoaction",
+    "signalnotavailable",
+)
+#: Whole names (squeezed) that mean "not available": common abbreviations.
+NOT_AVAILABLE_NAMES = ("na", "sna", "snv", "nv", "invalid", "notvalid", "novalue")
+#: Phrases that mark reserved / undefined values.
+RESERVED_PHRASES = ("reserved", "notdefined", "undefined")
+#: Words that negate a following "error" ("NoError", "Not_Error", "WithoutError" are data).
+_NEGATIONS = ("no", "not", "non", "without", "none")
+_WORD = re.compile(r"[A-Z]+(?=[A-Z][a-z])|[A-Z]?[a-z]+|[A-Z]+|[0-9]+")
+
+
+def name_words(name: str) -> list[str]:
+    """Lowercase words of a value-table name: separators and camelCase split
+    (``"SAEReserved"`` -> sae, reserved; ``"DontCare_TakeNoAction"`` -> dont, care, take, no,
+    action)."""
+    return [w.lower() for w in _WORD.findall(name)]
+
 
 def classify_choice(name: str) -> Status:
-    """A raw value named in the value table: VALID unless its name says it is not data."""
-    return CHOICE_STATUS.get(name.replace("_", "").replace(" ", "").lower(), Status.VALID)
+    """A raw value named in the value table: VALID unless its name says it is not data.
+
+    The rule (docs/decode.md), on the name split into lowercase words:
+
+    1. NOT_AVAILABLE if the words joined contain a "not available" phrase
+       (:data:`NOT_AVAILABLE_PHRASES`: ``NotAvailable``, ``Unavailable``, ``NotSupported``,
+       ``NotAvailableOrNotSupported``, ``NotAvailableNotInstalled``, ``DontCare_TakeNoAction``,
+       ``Take no action``...) or the whole name is an abbreviation such as ``NA`` / ``SNA``;
+    2. ERROR if a word is ``error`` / ``err`` not right after a negation (``Error``,
+       ``Error_Indicator``, ``SensorError``; ``NoError`` is data);
+    3. RESERVED if the words contain ``reserved`` / ``notdefined`` / ``undefined``
+       (``Reserved``, ``SAEReserved``, ``Reserved_for_SAE``, ``NotDefined``);
+    4. otherwise VALID: the value is data even where the generic range rule would call it
+       "not available" (a 2-bit heater control with ``3 "HeaterOff"``; TC1 ``0xFB "Upshift"``).
+    """
+    words = name_words(name)
+    joined = "".join(words)
+    if any(p in joined for p in NOT_AVAILABLE_PHRASES) or joined in NOT_AVAILABLE_NAMES:
+        return Status.NOT_AVAILABLE
+    for i, w in enumerate(words):
+        if w in ("error", "err", "errors") and not (i and words[i - 1] in _NEGATIONS):
+            return Status.ERROR
+    if any(p in joined for p in RESERVED_PHRASES):
+        return Status.RESERVED
+    return Status.VALID
 
 
 # --- counter / checksum folds (TSC1 SPN 4206/4207, XBR SPN 3189/3188) -------------------------
