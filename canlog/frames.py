@@ -6,6 +6,7 @@ object per frame; that is what lets the decoder run at millions of frames per se
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,6 +67,8 @@ class FrameBatch:
     """Records that are not frames (comments, headers, events): not errors, just counted."""
     source_bytes: int = 0
     """Bytes of the input consumed for this batch (for the progress bar)."""
+    other_kinds: Counter | None = None
+    """Kinds of the skipped records when the reader tells them apart (TRC status rows...)."""
     relative_lines: bool = False
     """Line numbers in ``bad`` count from the chunk's first line (the pipeline fixes them)."""
 
@@ -207,4 +210,6 @@ def take(batch: FrameBatch, rows: np.ndarray) -> FrameBatch:
         records=batch.records,
         skipped_records=batch.skipped_records,
         source_bytes=batch.source_bytes,
+        other_kinds=batch.other_kinds,
+        relative_lines=batch.relative_lines,
     )

@@ -427,6 +427,8 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
     fstats.frames += res.frames + res.other_channel
     fstats.bad += len(batch.bad)
     fstats.skipped_records += batch.skipped_records
+    if batch.other_kinds:
+        fstats.other_kinds.update(batch.other_kinds)
     _merge_messages(res, summary)
     res.batch = None  # free the frames before the sinks allocate
     for s in sinks:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import base64
 import binascii
 import gzip
+from collections import Counter
 from collections.abc import Iterator
 
 from canlog.frames import (
@@ -67,11 +68,13 @@ def read_trc(path: str, gz: bool, chunk_bytes: int = 0) -> Iterator[FrameBatch]:
                 bad.append(BadRecord(path, lines.line, None, f"cannot parse: {exc}", line[:120]))
                 return None
             if msg is None:
+                # python-can drops these silently (logging.info): count them by row type
                 state["skipped"] += 1
+                state["kinds"][_trc_row_kind(self, cols)] += 1
             return msg
 
     bad: list[BadRecord] = []
-    state = {"skipped": 0}
+    state = {"skipped": 0, "kinds": Counter()}
     lines = _CountingLines(_open_text(path, gz))
     reader = Reader(lines)
     builder = FrameListBuilder()
@@ -103,12 +106,41 @@ def read_trc(path: str, gz: bool, chunk_bytes: int = 0) -> Iterator[FrameBatch]:
         lines.close()
 
 
+#: PEAK TRC row types python-can does not return as messages.
+TRC_ROW_NAMES = {
+    "ER": "TRC error frame rows (ER)",
+    "EC": "TRC error counter rows (EC)",
+    "ST": "TRC status rows (ST)",
+    "EV": "TRC event rows (EV)",
+    "ET": "TRC error/trigger rows (ET)",
+}
+
+
+def _trc_row_kind(reader, cols) -> str:
+    """The kind of a TRC row python-can skipped (its type column), for the summary."""
+    try:
+        if "T" in getattr(reader, "columns", {}):
+            t = cols[reader.columns["T"]]
+        elif len(cols) > 3 and cols[3] in ("Tx", "Rx", "Error", "Warng", "Status"):
+            t = cols[3]
+        elif len(cols) > 2 and cols[2] in ("Tx", "Rx", "Error", "Warng", "Status"):
+            t = cols[2]
+        else:
+            t = "bus info" if len(cols) > 2 and cols[2] == "FFFFFFFF" else "other"
+    except (IndexError, KeyError):
+        t = "other"
+    return TRC_ROW_NAMES.get(t, f"TRC {t} rows")
+
+
 def _finish(builder, codes, bad, state, lines) -> FrameBatch:
     batch = builder.build(codes)
     batch.bad = list(bad)
     bad.clear()
     batch.skipped_records = state["skipped"]
     state["skipped"] = 0
+    if state.get("kinds"):
+        batch.other_kinds = state["kinds"]
+        state["kinds"] = Counter()
     batch.records = len(batch) + len(batch.bad) + batch.skipped_records
     return batch
 

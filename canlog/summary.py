@@ -137,6 +137,8 @@ class FileStats:
     backwards: int = 0
     """Times a frame's timestamp is earlier than the one before it (file order is kept)."""
     last_ts: float | None = None
+    other_kinds: Counter = field(default_factory=Counter)
+    """Skipped (non-frame) records by kind, where the reader tells them apart."""
 
 
 @dataclass
@@ -239,7 +241,11 @@ class DecodeSummary:
             "dbc": self.dbc,
             "match": self.match_mode,
             "files": [
-                {k: v for k, v in vars(f).items() if k != "last_ts"} for f in self.files
+                {
+                    **{k: v for k, v in vars(f).items() if k not in ("last_ts", "other_kinds")},
+                    "other_records_by_kind": dict(f.other_kinds),
+                }
+                for f in self.files
             ],
             "frames": self.frames,
             "other_channel_frames": self.other_channel_frames,
@@ -295,9 +301,12 @@ class DecodeSummary:
             lines.append(f"  DBC {self.dbc}: ignored {self.dbc_ignored.describe()}")
         for f in self.files:
             back = f", timestamps step back {f.backwards} times" if f.backwards else ""
+            kinds = ""
+            if f.other_kinds:
+                kinds = " (" + ", ".join(f"{k}: {n}" for k, n in f.other_kinds.most_common()) + ")"
             lines.append(
                 f"  {f.path} [{f.format}]: {f.frames} frames, {f.bad} bad, "
-                f"{f.skipped_records} other records{back}"
+                f"{f.skipped_records} other records{kinds}{back}"
             )
         if len(self.channels) > 1:
             chans = ", ".join(f"{c or '?'}: {n}" for c, n in self.channels.most_common())

@@ -133,8 +133,8 @@ NOT_AVAILABLE_PHRASES = (
 NOT_AVAILABLE_NAMES = ("na", "sna", "snv", "nv", "invalid", "notvalid", "novalue")
 #: Phrases that mark reserved / undefined values.
 RESERVED_PHRASES = ("reserved", "notdefined", "undefined")
-#: Words that negate a following "error" ("NoError", "Not_Error", "WithoutError" are data).
-_NEGATIONS = ("no", "not", "non", "without", "none")
+#: Words that may accompany "error" in the name of the J1939 error indicator.
+_ERROR_FILLER = ("indicator", "condition", "state", "signal", "value", "sae", "j1939")
 _WORD = re.compile(r"[A-Z]+(?=[A-Z][a-z])|[A-Z]?[a-z]+|[A-Z]+|[0-9]+")
 
 
@@ -154,8 +154,10 @@ def classify_choice(name: str) -> Status:
        (:data:`NOT_AVAILABLE_PHRASES`: ``NotAvailable``, ``Unavailable``, ``NotSupported``,
        ``NotAvailableOrNotSupported``, ``NotAvailableNotInstalled``, ``DontCare_TakeNoAction``,
        ``Take no action``...) or the whole name is an abbreviation such as ``NA`` / ``SNA``;
-    2. ERROR if a word is ``error`` / ``err`` not right after a negation (``Error``,
-       ``Error_Indicator``, ``SensorError``; ``NoError`` is data);
+    2. ERROR if the name is the error indicator: its words are ``error`` (or ``err``) plus at
+       most filler words such as ``indicator`` / ``condition`` (``Error``,
+       ``Error_Indicator``, ``ErrorCondition``); ``NoError``, ``ErrorActive`` and
+       ``SensorError`` name states and are data;
     3. RESERVED if the words contain ``reserved`` / ``notdefined`` / ``undefined``
        (``Reserved``, ``SAEReserved``, ``Reserved_for_SAE``, ``NotDefined``);
     4. otherwise VALID: the value is data even where the generic range rule would call it
@@ -165,9 +167,9 @@ def classify_choice(name: str) -> Status:
     joined = "".join(words)
     if any(p in joined for p in NOT_AVAILABLE_PHRASES) or joined in NOT_AVAILABLE_NAMES:
         return Status.NOT_AVAILABLE
-    for i, w in enumerate(words):
-        if w in ("error", "err", "errors") and not (i and words[i - 1] in _NEGATIONS):
-            return Status.ERROR
+    core = [w for w in words if w not in _ERROR_FILLER]
+    if core in (["error"], ["err"]):
+        return Status.ERROR
     if any(p in joined for p in RESERVED_PHRASES):
         return Status.RESERVED
     return Status.VALID
