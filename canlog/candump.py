@@ -15,6 +15,7 @@ from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
     KIND_REMOTE,
+    BadBlock,
     BadRecord,
     FrameBatch,
     FrameListBuilder,
@@ -130,6 +131,8 @@ def parse_chunk(buf: bytes, path: str = "<log>", first_line: int = 1) -> FrameBa
     nlines = starts.shape[0]
     out = _Columns(nlines)
     fast = np.zeros(nlines, bool)
+    bulk_bad = np.zeros(nlines, bool)
+    bad_blocks: list[BadBlock] = []
     channels: list[str] = []
     if nlines:
         lengths = ends - starts
@@ -157,7 +160,22 @@ def parse_chunk(buf: bytes, path: str = "<log>", first_line: int = 1) -> FrameBa
                 block = _gather_rows(text, starts[rows], length)
                 ok = _parse_block(block, h, out, rows, channels)
                 fast[rows[ok]] = True
-    slow = np.flatnonzero(~fast)
+                if not ok.any() and rows.shape[0] > 8:
+                    got = _bad_length_rows(block, h)
+                    if got is not None:
+                        bad_ok, reason = got
+                        sel = rows[bad_ok]
+                        bulk_bad[sel] = True
+                        shown = block[np.flatnonzero(bad_ok)[:_BULK_TEXTS]]
+                        bad_blocks.append(
+                            BadBlock(
+                                path,
+                                sel + first_line,
+                                reason,
+                                [_show(bytes(r)) for r in shown],
+                            )
+                        )
+    slow = np.flatnonzero(~(fast | bulk_bad))
     bad: list[BadRecord] = []
     blank = 0
     keep = fast
@@ -196,13 +214,49 @@ def parse_chunk(buf: bytes, path: str = "<log>", first_line: int = 1) -> FrameBa
         channel=cols[5],
         channels=channels,
         bad=bad,
+        bad_blocks=bad_blocks,
         records=nlines,
         skipped_records=blank,
         source_bytes=len(buf),
     )
 
 
-_MAX_FAST_LEN = 120
+_MAX_FAST_LEN = 300
+#: Excerpts kept per bulk group of bad lines (the summary keeps 200 in all).
+_BULK_TEXTS = 200
+_BAD_LENGTH = "data bytes is not a CAN or CAN FD length"
+
+
+def _bad_length_rows(block: np.ndarray, h: int) -> tuple[np.ndarray, str] | None:
+    """Lines shaped like candump frames whose payload has a length no CAN frame has.
+
+    A whole group of such lines (same length, ``#`` at the same column: 39-byte payloads on a
+    classic-CAN log, say) is one bad-record kind. Every field but the payload is validated
+    with the block parser on the line with its payload cut out, the payload as hex; the rows
+    that pass are exactly the lines :func:`parse_line` rejects with this reason.
+    """
+    try:
+        row = bytes(block[0]).decode("ascii")
+        parse_line(row)
+        return None
+    except UnicodeDecodeError:
+        return None
+    except LineError as exc:
+        reason = str(exc)
+    if not reason.endswith(_BAD_LENGTH):
+        return None
+    suffix = 2 if row[-2:].lower() in (" r", " t") else 0
+    nchars = len(row) - suffix - h - 1
+    if nchars <= 0 or nchars % 2:
+        return None
+    m = block.shape[0]
+    probe = np.empty((m, h + 1 + suffix), np.uint8)
+    probe[:, : h + 1] = block[:, : h + 1]
+    if suffix:
+        probe[:, h + 1 :] = block[:, block.shape[1] - suffix :]
+    ok = _parse_block(probe, h, _Columns(m), None, [])
+    _, ok_data = _hex_bytes(np.ascontiguousarray(block[:, h + 1 : h + 1 + nchars]))
+    return ok & ok_data, reason
 
 
 def _uniform_parse(text: np.ndarray) -> FrameBatch | None:

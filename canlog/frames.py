@@ -45,6 +45,32 @@ class BadRecord:
 
 
 @dataclass
+class BadBlock:
+    """Many bad records of one kind found at once (vectorised): line numbers and one reason.
+
+    A log with 5 % malformed lines has hundreds of thousands of them; one object per line
+    would cost more than decoding the good ones. The summary counts them all and turns only
+    the first few into :class:`BadRecord` (with their text).
+    """
+
+    path: str
+    lines: np.ndarray
+    """1-based line numbers (chunk-relative when the batch's ``relative_lines`` is set)."""
+    reason: str
+    texts: list[str]
+    """Excerpts of the first lines (at most as many as the summary keeps)."""
+
+    def __len__(self) -> int:
+        return int(self.lines.shape[0])
+
+    def records(self, limit: int, line_base: int = 0) -> list[BadRecord]:
+        return [
+            BadRecord(self.path, int(line) + line_base, None, self.reason, text)
+            for line, text in zip(self.lines[:limit].tolist(), self.texts[:limit])
+        ]
+
+
+@dataclass
 class FrameBatch:
     """Frames of one chunk, in log order.
 
@@ -61,6 +87,8 @@ class FrameBatch:
     channel: np.ndarray  # uint16 code into ``channels``
     channels: list[str] = field(default_factory=list)
     bad: list[BadRecord] = field(default_factory=list)
+    bad_blocks: list[BadBlock] = field(default_factory=list)
+    """Bad records found in bulk (see :class:`BadBlock`); counted with ``bad``."""
     records: int = 0
     """Lines or objects the reader looked at (frames + bad + skipped non-frame records)."""
     skipped_records: int = 0
@@ -74,6 +102,10 @@ class FrameBatch:
 
     def __len__(self) -> int:
         return int(self.timestamp_s.shape[0])
+
+    @property
+    def bad_count(self) -> int:
+        return len(self.bad) + sum(len(b) for b in self.bad_blocks)
 
     @property
     def width(self) -> int:
@@ -189,6 +221,7 @@ def concat_batches(batches: list[FrameBatch]) -> FrameBatch:
     )
     for b in batches:
         out.bad.extend(b.bad)
+        out.bad_blocks.extend(b.bad_blocks)
         out.records += b.records
         out.skipped_records += b.skipped_records
         out.source_bytes += b.source_bytes
@@ -207,6 +240,7 @@ def take(batch: FrameBatch, rows: np.ndarray) -> FrameBatch:
         channel=batch.channel[rows],
         channels=batch.channels,
         bad=batch.bad,
+        bad_blocks=batch.bad_blocks,
         records=batch.records,
         skipped_records=batch.skipped_records,
         source_bytes=batch.source_bytes,

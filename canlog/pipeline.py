@@ -226,36 +226,37 @@ class Decoder:
 
 
 class Transport:
-    """J1939 BAM reassembly across chunks (``controller.tp.BamReassembler``), in log order.
+    """J1939 BAM reassembly across chunks (``canlog.bam``: ``controller.tp``'s rules), in log
+    order.
 
     Completed transfers become frames of their PGN (e.g. EC1's 40 bytes) and are decoded like
     any other frame; aborted and unfinished transfers are counted in the summary.
     """
 
     def __init__(self) -> None:
-        from controller.tp import BamReassembler
+        from canlog.bam import BamState
 
-        self.bam = BamReassembler()
-        self.priority: dict[int, int] = {}
+        self.state = BamState()
 
     def feed(self, tp) -> FrameBatch | None:
-        from canlog.frames import FrameListBuilder
-        from controller import j1939
-
-        out = FrameListBuilder()
         ts, ids, lengths, data = tp
-        for t, cid, n, row in zip(ts.tolist(), ids.tolist(), lengths.tolist(), data):
-            if ((cid >> 16) & 0xFF) == 0xEC:
-                self.priority[cid & 0xFF] = (cid >> 26) & 7
-            got = self.bam.feed(cid, row[:n].tobytes(), t)
-            if got is not None:
-                pgn, sa, payload = got
-                fid = j1939.frame_id(self.priority.get(sa, 6), pgn, sa)
-                out.add(t, fid, True, payload)
-        return out.build() if len(out) else None
+        t, cid, size, payload = self.state.feed(ts, ids, lengths, data)
+        if not t.shape[0]:
+            return None
+        n = t.shape[0]
+        return FrameBatch(
+            timestamp_s=t,
+            can_id=cid,
+            is_extended=np.ones(n, bool),
+            length=np.minimum(size, 255).astype(np.uint8),
+            data=payload,
+            kind=np.zeros(n, np.uint8),
+            channel=np.zeros(n, np.uint16),
+            channels=[""],
+        )
 
     def finish(self) -> None:
-        self.bam.expire(float("inf"))
+        self.state.finish()
 
 
 def gap_limit_s(msg) -> float | None:
@@ -353,8 +354,18 @@ def decode_logs(
         if bar is not None:
             bar.close()
     transport.finish()
-    summary.transport_completed.update(transport.bam.stats.completed)
-    summary.transport_aborted.update(transport.bam.stats.aborted)
+    summary.transport_completed.update(transport.state.completed)
+    summary.transport_aborted.update(transport.state.aborted)
+    if transport.state.not_bam:
+        summary.notes.append(
+            f"{transport.state.not_bam} TP.CM frames to global were not BAM announcements "
+            "(RTS/CTS control bytes; connection-mode transport is not reassembled)"
+        )
+    if transport.state.unusable_pgn:
+        summary.notes.append(
+            f"{transport.state.unusable_pgn} BAM transfers announced a PGN above 0x3FFFF "
+            "(not decodable)"
+        )
     summary.elapsed_s = time.perf_counter() - start
     for s in sinks:
         summary.outputs.extend(s.close())
@@ -422,10 +433,10 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
     summary.unknown.update(res.unknown)
     summary.unsupported.update(res.unsupported)
     summary.channels.update(res.channels)
-    summary.add_bad(batch.bad, base)
+    summary.add_bad(batch.bad, base, batch.bad_blocks)
     fstats.records += batch.records
     fstats.frames += res.frames + res.other_channel
-    fstats.bad += len(batch.bad)
+    fstats.bad += batch.bad_count
     fstats.skipped_records += batch.skipped_records
     if batch.other_kinds:
         fstats.other_kinds.update(batch.other_kinds)

@@ -178,19 +178,32 @@ class DecodeSummary:
     and "late" counts are not meaningful. None: not enough cyclic messages to tell."""
     timing_note: str = ""
 
-    def add_bad(self, records, line_base: int = 0) -> None:
-        """Count bad records; keep the first MAX_BAD_KEPT (their line numbers + ``line_base``)."""
-        self.bad_count += len(records)
-        self.bad_by_kind.update(bad_kind(b.reason) for b in records)
+    def add_bad(self, records, line_base: int = 0, blocks=()) -> None:
+        """Count bad records (and bulk ``BadBlock``s); keep the first MAX_BAD_KEPT in line
+        order (their line numbers + ``line_base``: chunk-relative numbers made absolute)."""
+        self.bad_count += len(records) + sum(len(b) for b in blocks)
+        if len(records) > 64:
+            kinds = Counter(b.reason for b in records)
+            for reason, n in kinds.items():
+                self.bad_by_kind[bad_kind(reason)] += n
+        else:
+            self.bad_by_kind.update(bad_kind(b.reason) for b in records)
+        for b in blocks:
+            self.bad_by_kind[bad_kind(b.reason)] += len(b)
         room = MAX_BAD_KEPT - len(self.bad)
-        if room > 0:
-            keep = records[:room]
-            if line_base:
-                keep = [
-                    dataclasses.replace(b, line=b.line + line_base) if b.line is not None else b
-                    for b in keep
-                ]
-            self.bad.extend(keep)
+        if room <= 0:
+            return
+        keep = [
+            dataclasses.replace(b, line=b.line + line_base)
+            if line_base and b.line is not None
+            else b
+            for b in records[:room]
+        ]
+        if blocks:
+            for b in blocks:
+                keep.extend(b.records(room, line_base))
+            keep.sort(key=lambda r: (r.line is None, r.line or 0))
+        self.bad.extend(keep[:room])
 
     def check_timing(self) -> None:
         """Decide whether timestamps are real time: set ``timing_real_time`` / ``timing_note``.

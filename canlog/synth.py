@@ -182,3 +182,125 @@ def write_candump(
             done += m
             part += 1
     return path
+
+
+def with_bam_traffic(
+    batch: FrameBatch,
+    layouts: list[MessageLayout],
+    fraction: float,
+    seed: int = 0,
+    pgn_message: str = "EC1",
+    senders: int = 200,
+    concurrent: int = 20,
+) -> FrameBatch:
+    """``batch`` with J1939 BAM transfers mixed in, so that ``fraction`` of the frames are
+    TP.CM / TP.DT: ``pgn_message``'s payloads from ``senders`` source addresses, ``concurrent``
+    transfers interleaved at a time (a busy truck bus, or a flood when ``fraction`` is high).
+    Timestamps are re-drawn strictly increasing over the merged frames."""
+    from controller import j1939, tp
+
+    rng = np.random.default_rng(seed)
+    msg = next(m for m in layouts if m.name == pgn_message)
+    per = 1 + (msg.length + 6) // 7
+    n_total = round(len(batch) / (1 - fraction))
+    transfers = (n_total - len(batch)) // per
+    n_tp = transfers * per
+    pgn = j1939.pgn_of(msg.frame_id)
+    payload = np.full((transfers, per * 7), 0xFF, np.uint8)
+    payload[:, : msg.length] = valid_payloads(msg, transfers, rng)
+    sa = (np.arange(transfers) % senders).astype(np.uint32)
+    data = np.zeros((transfers, per, 8), np.uint8)
+    data[:, 0] = [tp.CONTROL_BAM, msg.length & 0xFF, msg.length >> 8, per - 1, 0xFF,
+                  pgn & 0xFF, (pgn >> 8) & 0xFF, pgn >> 16]  # fmt: skip
+    data[:, 1:, 0] = np.arange(1, per, dtype=np.uint8)
+    data[:, 1:, 1:] = payload[:, : (per - 1) * 7].reshape(transfers, per - 1, 7)
+    ids = np.empty((transfers, per), np.uint32)
+    ids[:, 0] = j1939.frame_id(7, tp.PGN_TP_CM, 0, 0xFF)
+    ids[:, 1:] = j1939.frame_id(7, tp.PGN_TP_DT, 0, 0xFF)
+    ids |= sa[:, None]
+    # transfer j is the (j // concurrent)-th of stream j % concurrent; streams interleave
+    j = np.arange(transfers)[:, None]
+    f = np.arange(per)[None, :]
+    order = np.argsort((((j // concurrent) * per + f) * concurrent + j % concurrent).reshape(-1))
+    tp_ids = ids.reshape(-1)[order]
+    tp_data = data.reshape(-1, 8)[order]
+    n = len(batch) + n_tp
+    is_tp = np.zeros(n, bool)
+    is_tp[np.sort(rng.choice(n, n_tp, replace=False))] = True
+    out_ids = np.empty(n, np.uint32)
+    out_ext = np.empty(n, bool)
+    out_len = np.empty(n, np.uint8)
+    out_data = np.empty((n, 8), np.uint8)
+    out_ids[is_tp], out_ids[~is_tp] = tp_ids, batch.can_id
+    out_ext[is_tp], out_ext[~is_tp] = True, batch.is_extended
+    out_len[is_tp], out_len[~is_tp] = 8, batch.length
+    out_data[is_tp], out_data[~is_tp] = tp_data, batch.data
+    steps_us = rng.integers(30, 250, n)
+    ts_us = round(float(batch.timestamp_s[0]) * 1e6) + np.cumsum(steps_us)
+    return FrameBatch(
+        timestamp_s=ts_us / 1e6,
+        can_id=out_ids,
+        is_extended=out_ext,
+        length=out_len,
+        data=out_data,
+        kind=np.full(n, KIND_DATA, np.uint8),
+        channel=np.zeros(n, np.uint16),
+        channels=["can0"],
+    )
+
+
+def malformed_lines(text: bytes, every: int, payload_bytes: int = 39) -> tuple[bytes, int]:
+    """candump text with every ``every``-th line's payload replaced by ``payload_bytes``
+    bytes (no CAN frame has 39): the lines a broken logger or a bad conversion leaves.
+    Returns (text, number of lines replaced)."""
+    lines = text.split(b"\n")
+    tail = lines.pop() if lines and not lines[-1] else None
+    bad = b"AB" * payload_bytes
+    count = 0
+    for i in range(0, len(lines), every):
+        line = lines[i]
+        h = line.find(b"#")
+        suffix = line[-2:] if line[-2:] in (b" R", b" T") else b""
+        lines[i] = line[: h + 1] + bad + suffix
+        count += 1
+    if tail is not None:
+        lines.append(tail)
+    return b"\n".join(lines), count
+
+
+def write_candump_mix(
+    path: str | Path,
+    layouts: list[MessageLayout],
+    n: int,
+    seed: int = 0,
+    malformed_every: int = 0,
+    tp_fraction: float = 0.0,
+    chunk: int = 1_000_000,
+) -> dict:
+    """Like :func:`write_candump`, optionally with malformed lines (every
+    ``malformed_every``-th) and BAM traffic (``tp_fraction`` of the frames). Returns counts:
+    {"records", "malformed", "tp_frames"}."""
+    path = Path(path)
+    counts = {"records": 0, "malformed": 0, "tp_frames": 0}
+    with open(path, "wb") as fh:
+        done = part = 0
+        t0 = 1_700_000_000.0
+        while done < n:
+            m = min(chunk, n - done)
+            base = random_frames(layouts, int(m * (1 - tp_fraction)), seed=seed + part, start_s=t0)
+            if not len(base):
+                break
+            batch = base
+            if tp_fraction > 0:
+                batch = with_bam_traffic(base, layouts, tp_fraction, seed=seed + part)
+                counts["tp_frames"] += len(batch) - len(base)
+            text = candump_bytes(batch)
+            if malformed_every:
+                text, bad = malformed_lines(text, malformed_every)
+                counts["malformed"] += bad
+            fh.write(text)
+            t0 = float(batch.timestamp_s[-1])
+            done += len(batch)
+            counts["records"] += len(batch)
+            part += 1
+    return counts

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import can
 import numpy as np
+import pytest
 from logdecode_helpers import write_log
 
 from canlog import DecodeOptions, dbcload, decode_file
@@ -137,8 +138,20 @@ def test_11_and_29_bit_on_different_channels(tmp_path) -> None:
     assert one.frames == 20 and one.other_channel_frames == 20
 
 
-def test_bam_flood_from_hundreds_of_sources_matches_the_reference_reassembler(tmp_path) -> None:
-    """254 senders start BAMs at once, interleaved; some sequences are broken or stop."""
+@pytest.mark.parametrize("compiled", [False, True], ids=["python", "numba"])
+def test_bam_flood_from_hundreds_of_sources_matches_the_reference_reassembler(
+    tmp_path, monkeypatch, compiled
+) -> None:
+    """254 senders start BAMs at once, interleaved; some sequences are broken or stop.
+
+    Both ways the reassembly loop runs (plain Python for small chunks, numba-compiled for
+    big ones) give what ``controller.tp.BamReassembler`` gives frame by frame."""
+    from canlog import bam
+
+    if compiled:
+        monkeypatch.setattr(bam, "JIT_MIN_FRAMES", 0)
+    else:
+        monkeypatch.setattr(bam, "_jitted", None)
     rng = np.random.default_rng(3)
     streams = []
     for sa in range(254):
@@ -149,7 +162,7 @@ def test_bam_flood_from_hundreds_of_sources_matches_the_reference_reassembler(tm
         if sa % 11 == 0:
             frames = frames[:-1]  # stops: times out
         if sa % 13 == 0:
-            frames = frames + [frames[0]]  # restarts
+            frames = [*frames, frames[0]]  # restarts
         streams.append(frames)
     ordered = []
     t = 1000.0
@@ -230,7 +243,7 @@ def test_rate_needs_enough_frames(tmp_path) -> None:
     assert summary.messages["EEC1"].rate_hz is None
     row = next(ln for ln in summary.render().splitlines() if ln.startswith("EEC1"))
     assert row.split()[3] == "-"
-    write_log(path, msgs + [can.Message(timestamp=1.01, arbitration_id=0x0CF00400, data=bytes(8))])
+    write_log(path, [*msgs, can.Message(timestamp=1.01, arbitration_id=0x0CF00400, data=bytes(8))])
     _, summary = decode_file(path, dm1_db(tmp_path))
     assert summary.messages["EEC1"].rate_hz is not None
 

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import can
 import cantools
-import numpy as np
 import pytest
 from logdecode_helpers import to_messages, write_log
 
@@ -76,7 +75,7 @@ def test_vector_dbc_loads_and_reports_what_was_ignored() -> None:
     eec1 = db.get_message_by_name("EEC1")
     assert str(eec1.get_signal_by_name("EngTorqueMode").choices[0]) == "LowIdleGovernor; no request"
     assert str(db.get_message_by_name("CCVS1").signals[0].choices[3]) == "Unavailable"
-    with pytest.raises(dbcload.DbcLoadError, match="--strict-dbc.*4 VAL_ entries"):
+    with pytest.raises(dbcload.DbcLoadError, match=r"--strict-dbc.*4 VAL_ entries"):
         dbcload.load(VECTOR_DBC, strict=True)
 
 
