@@ -90,7 +90,8 @@ def _load_dbc(args, prog: str):
     from canlog import dbcload
 
     path = args.dbc or layout.default_dbc_path()
-    db, report = dbcload.load(path, strict=args.strict_dbc)
+    db = dbcload.compile_file(path, strict=args.strict_dbc)
+    report = db.report
     if report:
         print(
             f"{prog}: warning: {path}: ignored {report.describe()} (--strict-dbc refuses this)",

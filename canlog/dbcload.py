@@ -19,6 +19,10 @@ cantools version the package allows.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.util
+import os
+import pickle
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,3 +176,115 @@ def load(path: str | Path | None = None, strict: bool = False):
             db.messages.remove(m)
         db.refresh()
     return db, report
+
+
+# --- compiled DBCs, cached between runs -----------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MessageStub:
+    """A DBC message the decoder cannot decode (multiplexed...): only matched and counted."""
+
+    name: str
+    frame_id: int
+    is_extended: bool
+    j1939: bool
+
+
+@dataclass
+class CompiledDbc:
+    """What decoding needs from a DBC, with no cantools object in it (so it can be cached)."""
+
+    name: str
+    layouts: list
+    """``controller.layout.MessageLayout`` of every decodable message, in DBC order."""
+    skipped: dict[str, str]
+    """Message name -> why it cannot be decoded."""
+    stubs: list[MessageStub]
+    report: LoadReport
+
+
+def compile_db(db, name: str = "<database>", report: LoadReport | None = None) -> CompiledDbc:
+    """Compile a loaded cantools Database."""
+    layouts, skipped = layout.compile_database(db, skip_unsupported=True)
+    stubs = [
+        MessageStub(
+            m.name, m.frame_id, m.is_extended_frame, m.protocol == "j1939" and m.is_extended_frame
+        )
+        for m in db.messages
+        if m.name in skipped
+    ]
+    return CompiledDbc(name, layouts, skipped, stubs, report or LoadReport(name))
+
+
+#: Bump when CompiledDbc's meaning changes without a change to the files in _CODE.
+_CACHE_FORMAT = 1
+_CODE = ("controller/layout.py", "controller/j1939.py", "canlog/dbcload.py")
+
+
+def cache_dir() -> Path:
+    """``$ECOSHIFT_CACHE_DIR``, else ``$XDG_CACHE_HOME/ecoshift``, else ``~/.cache/ecoshift``."""
+    env = os.environ.get("ECOSHIFT_CACHE_DIR")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ecoshift"
+
+
+def _fingerprint(raw: bytes, strict: bool) -> str:
+    """Cache key: the DBC's bytes, strictness, this code and the installed cantools."""
+    h = hashlib.sha256(raw)
+    h.update(f"|{strict}|{_CACHE_FORMAT}|".encode())
+    root = Path(__file__).resolve().parents[1]
+    for rel in _CODE:
+        h.update((root / rel).read_bytes())
+    spec = importlib.util.find_spec("cantools")
+    if spec is not None and spec.origin:
+        st = os.stat(spec.origin)
+        h.update(f"|{spec.origin}|{st.st_mtime_ns}|{st.st_size}".encode())
+    return h.hexdigest()[:32]
+
+
+def compile_file(
+    path: str | Path | None = None, strict: bool = False, cache: bool = True
+) -> CompiledDbc:
+    """Load (``load``) and compile a DBC, through a cache keyed by its content.
+
+    Parsing a DBC needs cantools (importing it alone takes ~0.15 s of CPU, parsing a big
+    Vector J1939 database seconds); a decode run needs only the compiled layouts. They are
+    pickled in :func:`cache_dir` keyed by the file's bytes, ``strict``, the compiling code and
+    the cantools installation, so a changed DBC, code or cantools is compiled afresh. A cache
+    that cannot be read or written is ignored (the file is then parsed every time).
+    """
+    path = Path(path) if path is not None else layout.default_dbc_path()
+    if not cache or path.suffix.lower() != ".dbc":
+        db, report = load(path, strict)
+        return compile_db(db, str(path), report)
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such DBC file") from None
+    except OSError as exc:
+        raise DbcLoadError(f"{path}: cannot read DBC: {exc.strerror or exc}") from None
+    key = _fingerprint(raw, strict)
+    cached = cache_dir() / f"dbc-{key}.pkl"
+    try:
+        with open(cached, "rb") as fh:
+            got = pickle.load(fh)
+        if isinstance(got, CompiledDbc):
+            got.name = str(path)
+            got.report.path = str(path)
+            return got
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ImportError):
+        pass
+    db, report = load(path, strict)
+    compiled = compile_db(db, str(path), report)
+    try:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cached.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            pickle.dump(compiled, fh, protocol=pickle.HIGHEST_PROTOCOL)
+        os.replace(tmp, cached)
+    except OSError:
+        pass
+    return compiled

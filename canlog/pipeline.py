@@ -14,7 +14,6 @@ from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -23,7 +22,6 @@ from canlog.decoded import MessageChunk, MessageTable
 from canlog.frames import KIND_ERROR, KIND_REMOTE, FrameBatch
 from canlog.summary import DecodeSummary, FileStats, MessageStats
 from canlog.vdecode import MessageDecoder
-from controller import layout
 
 
 @dataclass(frozen=True)
@@ -83,23 +81,17 @@ class ChunkResult:
 
 
 class Decoder:
-    """Compiled DBC + match plan: decodes FrameBatches (thread-safe, no mutable state)."""
+    """Compiled DBC + match plan: decodes FrameBatches (thread-safe, no mutable state).
+
+    ``db``: a cantools Database or a ``canlog.dbcload.CompiledDbc``.
+    """
 
     def __init__(self, db, options: DecodeOptions = DecodeOptions()) -> None:
         self.options = options
-        self.layouts, self.skipped = layout.compile_database(db, skip_unsupported=True)
-        stubs = []
-        for m in db.messages:
-            if m.name in self.skipped:
-                stubs.append(
-                    SimpleNamespace(
-                        name=m.name,
-                        frame_id=m.frame_id,
-                        is_extended=m.is_extended_frame,
-                        j1939=m.protocol == "j1939" and m.is_extended_frame,
-                    )
-                )
-        self.targets = list(self.layouts) + stubs
+        compiled = db if isinstance(db, dbcload.CompiledDbc) else dbcload.compile_db(db)
+        self.compiled = compiled
+        self.layouts, self.skipped = compiled.layouts, compiled.skipped
+        self.targets = list(self.layouts) + list(compiled.stubs)
         self.mode = options.match or matching.default_mode(self.layouts)
         self.matcher = matching.Matcher(self.targets, self.mode)
         self.decoders = [MessageDecoder(m) for m in self.layouts]
@@ -311,12 +303,12 @@ def decode_logs(
     cannot be opened as its format (the message names it); bad lines and blocks inside a file
     are reported in the summary, never raised.
     """
-    report = None
-    if hasattr(dbc, "messages"):
+    if hasattr(dbc, "messages") or isinstance(dbc, dbcload.CompiledDbc):
         db = dbc
     else:
-        db, report = dbcload.load(dbc, strict=options.strict_dbc)
+        db = dbcload.compile_file(dbc, strict=options.strict_dbc)
     decoder = Decoder(db, options)
+    report = decoder.compiled.report
     sinks = sinks or []
     for s in sinks:
         s.open(decoder)
@@ -381,7 +373,10 @@ def decode_file(path, dbc, options: DecodeOptions = DecodeOptions()):
 
 
 def _new_summary(decoder: Decoder, dbc) -> DecodeSummary:
-    name = str(dbc) if isinstance(dbc, (str, Path)) else "<database>"
+    if isinstance(dbc, (str, Path)):
+        name = str(dbc)
+    else:
+        name = dbc.name if isinstance(dbc, dbcload.CompiledDbc) else "<database>"
     s = DecodeSummary(dbc=name, match_mode=decoder.mode)
     for m in decoder.layouts:
         s.messages[m.name] = MessageStats(

@@ -10,10 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-
-import cantools
+from typing import TYPE_CHECKING
 
 from controller import j1939
+
+if TYPE_CHECKING:  # cantools is imported when a DBC is parsed (start-up of log decoding)
+    import cantools
 
 
 class LayoutError(ValueError):
@@ -182,6 +184,8 @@ def load_database(
     path: str | Path | None = None, strict: bool = True
 ) -> cantools.database.Database:
     """Load a DBC with cantools; the error names the file."""
+    import cantools
+
     path = Path(path) if path is not None else default_dbc_path()
     if not path.is_file():  # the same "<path>: no such ... file" as logs, cycles and policies
         raise FileNotFoundError(f"{path}: no such DBC file")

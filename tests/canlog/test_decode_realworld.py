@@ -242,3 +242,25 @@ def test_equal_to_cantools_in_every_format(tmp_path, mixed_frames, suffix) -> No
     assert checked > 10_000 and nulls > 500
     # the 11-bit message's all-ones values were seen, and were data
     assert (tables["BODY11"].values("DoorSwitch") == 3).any()
+
+
+def test_compiled_dbc_cache_is_keyed_by_content(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("ECOSHIFT_CACHE_DIR", str(tmp_path / "cache"))
+    dbc = tmp_path / "v.dbc"
+    dbc.write_bytes(VECTOR_DBC.read_bytes())
+    first = dbcload.compile_file(dbc)
+    assert len(list((tmp_path / "cache").glob("dbc-*.pkl"))) == 1
+    again = dbcload.compile_file(dbc)  # from the cache
+    assert again.layouts == first.layouts and again.report.unused_val == first.report.unused_val
+    assert [m.name for m in again.layouts] == ["EEC1", "CCVS1", "TriggerFrame"]
+    # an edited DBC is compiled afresh, never served stale
+    dbc.write_text(dbc.read_text().replace("(0.125,0)", "(0.25,0)"))
+    edited = dbcload.compile_file(dbc)
+    assert edited.layouts[0].signal("EngSpeed").scale == 0.25
+    assert len(list((tmp_path / "cache").glob("dbc-*.pkl"))) == 2
+    # strict is part of the key: the tolerant entry never satisfies --strict-dbc
+    with pytest.raises(dbcload.DbcLoadError):
+        dbcload.compile_file(dbc, strict=True)
+    # an unusable cache directory is ignored
+    monkeypatch.setenv("ECOSHIFT_CACHE_DIR", str(dbc))  # a file, not a directory
+    assert dbcload.compile_file(dbc).layouts == edited.layouts
