@@ -153,22 +153,44 @@ class SignalDecoder:
         return out
 
     def status_counts(self, raw: np.ndarray, valid: np.ndarray | None) -> dict[str, int]:
-        """Counts of non-data values by status name (from ``status_of`` on distinct values)."""
+        """Counts of non-data values by status name, exactly ``status_of`` on each value.
+
+        For 8+ bit fields the generic J1939 status depends only on the most significant byte,
+        so one 256-bin count classifies every value; values the value table names with a
+        status of their own are counted one by one (a few per signal).
+        """
         if valid is None:
             return {}
         bad = raw[~valid]
         if not bad.shape[0]:
             return {}
-        if bad.dtype.itemsize <= 2:
-            counts = np.bincount(bad)
-            values = np.flatnonzero(counts)
-            counts = counts[values]
-        else:
-            values, counts = np.unique(bad, return_counts=True)
         out: dict[str, int] = {}
-        for v, c in zip(values.tolist(), counts.tolist()):
-            name = self.sig.status_of(int(v)).name.lower()
-            out[name] = out.get(name, 0) + int(c)
+
+        def add(status: j1939.Status, n: int) -> None:
+            if n:
+                name = status.name.lower()
+                out[name] = out.get(name, 0) + int(n)
+
+        if self.length < 8:
+            counts = np.bincount(bad.astype(np.intp, copy=False), minlength=1)
+            for v in np.flatnonzero(counts).tolist():
+                add(self.sig.status_of(v), int(counts[v]))
+            return out
+        shift = self.length - 8
+        top = (bad >> bad.dtype.type(shift)) if shift else bad
+        counts = np.bincount(top.astype(np.intp), minlength=256)
+        named = {
+            v: st
+            for v, st in self.sig.choice_status.items()
+            if st != j1939.Status.VALID and v <= self.mask
+        }
+        for v, st in named.items():
+            c = int(np.count_nonzero(bad == bad.dtype.type(v)))
+            if c:
+                add(st, c)
+                counts[v >> shift] -= c
+        for t in np.flatnonzero(counts).tolist():
+            add(j1939.classify_raw(t << shift, self.length), int(counts[t]))
         return out
 
 
