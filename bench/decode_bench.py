@@ -1,13 +1,19 @@
-"""Log decoder speed against python-can + cantools, side by side in one run (issue 7 targets).
+"""Log decoder speed as the user runs it: the whole ``ecoshift decode`` CLI process (start-up,
+DBC load and JIT included) beside the in-process figure and the python-can + cantools anchor,
+all measured in the same run, with ratios (issue 12 targets).
 
-    python bench/decode_bench.py                 # candump 2M frames, BLF/ASC 300k frames
-    python bench/decode_bench.py --frames 5e6    # bigger candump log
+    python bench/decode_bench.py                 # 6M-frame candump logs: clean, 5 % malformed,
+                                                 # 30 % BAM traffic; BLF/ASC readers (300k)
+    python bench/decode_bench.py --frames 2e6 --skip-readers      # quicker
     python bench/decode_bench.py --rss           # + peak RSS decoding a 10M-frame log to Parquet
 
-Targets: candump end to end >= 3M frames/s and >= 20x python-can ``LogReader`` + cantools
-``decode_message``; BLF and ASC readers >= 2x python-can's. The anchors are measured here, on
-this machine, in this run (on the first ``--anchor-frames`` frames: their per-frame cost does
-not depend on the log size). All logs are written to ``--workdir`` and deleted afterwards.
+Targets (wall time of the CLI process, 2 cores): >= 3 M frames/s to Parquet on the clean log,
+>= 2 M/s with 5 % malformed records, >= 1 M/s with 30 % TP traffic, RSS <= 1 GB. The shared
+machine is loaded by other jobs, so wall time depends on what else runs: every row also gives
+the CPU time (user + sys of the process) and a rate per CPU-second, which moves much less, and
+the ratios to the anchor measured in the same run. The CLI runs twice per log: the first run
+may compile (numba kernels, DBC cache), the second is what a user sees from then on; both are
+printed. Logs are written to ``--workdir`` and deleted afterwards.
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -39,14 +46,67 @@ def _row(name: str, n: int, dt: float, anchor: float | None) -> str:
     return f"  {name:<50}{n:>11,}{dt:>9.2f} s{_rate(n, dt) / 1e6:>9.2f} M/s {ratio}"
 
 
-def anchor_candump(path: Path, db, limit: int) -> tuple[int, float]:
-    """python-can LogReader + cantools Database.decode_message (exact IDs, as cantools needs)."""
+def anchor_candump(path: Path, db, limit: int) -> tuple[int, float, float]:
+    """python-can LogReader + cantools Database.decode_message (exact IDs, as cantools needs).
+
+    Returns (frames, wall s, CPU s)."""
     t = time.perf_counter()
+    c = time.process_time()
     n = 0
     for msg in itertools.islice(can.LogReader(str(path)), limit):
         db.decode_message(msg.arbitration_id, msg.data)
         n += 1
-    return n, time.perf_counter() - t
+    return n, time.perf_counter() - t, time.process_time() - c
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def cli_run(log: Path, out: Path, cache: Path, extra: tuple[str, ...] = ()) -> dict:
+    """Run ``python -m ecoshift.cli decode LOG -o OUT -q`` as a user would; wall, CPU, RSS.
+
+    CPU and peak RSS of that process come from ``/usr/bin/time`` (a tiny parent, so the RSS
+    is the decoder's own); without it only the wall time is measured.
+    """
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = [sys.executable, "-m", "ecoshift.cli", "decode", str(log), "-o", f"{out}/", "-q"]
+    cmd += ["--no-progress", *extra]
+    timer = shutil.which("time") or ("/usr/bin/time" if os.path.exists("/usr/bin/time") else None)
+    stats = out.parent / "time.txt"
+    if timer:
+        cmd = [timer, "-f", "%U %S %M", "-o", str(stats), *cmd]
+    # the bench's own caches (compiled DBC, numba kernels): the first run of all starts cold
+    env = dict(
+        os.environ,
+        PYTHONPATH=str(ROOT),
+        ECOSHIFT_CACHE_DIR=str(cache),
+        NUMBA_CACHE_DIR=str(cache / "numba"),
+    )
+    t = time.perf_counter()
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t
+    got = {"wall": wall, "cpu": None, "rss_mb": None, "rc": res.returncode, "err": res.stderr}
+    if timer and stats.exists():
+        user, sys_, kb = stats.read_text().split()[-3:]
+        got.update(cpu=float(user) + float(sys_), rss_mb=int(kb) / 1024)
+        stats.unlink()
+    return got
+
+
+def in_process(log: Path, db, out: Path) -> tuple[int, float, float]:
+    """decode_logs to Parquet in this process (no start-up): (frames, wall s, CPU s)."""
+    if out.exists():
+        shutil.rmtree(out)
+    t = time.perf_counter()
+    c = time.process_time()
+    summary = pipeline.decode_logs(
+        [log],
+        db,
+        [sinks.MessageFilesSink(out, "parquet")],
+        pipeline.DecodeOptions(progress=False),
+    )
+    return summary.frames + summary.bad_count, time.perf_counter() - t, time.process_time() - c
 
 
 def anchor_reader(path: Path, limit: int | None = None) -> tuple[int, float]:
@@ -79,6 +139,19 @@ def ours_decode(
         ok = summary.bad_count == 0 and summary.decoded_frames == summary.frames
         assert ok, summary.render()
     return summary.frames, best
+
+
+def _cli_row(name: str, n: int, got: dict, anchor: float, anchor_cpu: float) -> str:
+    wall = got["wall"]
+    cpu = got["cpu"]
+    rate = _rate(n, wall)
+    cells = f"  {name:<44}{n:>11,}{wall:>7.2f}s{rate / 1e6:>7.2f}{rate / anchor:>8.1f}x"
+    if cpu:
+        crate = _rate(n, cpu)
+        cells += f"{cpu:>8.2f}{crate / 1e6:>9.2f}{crate / anchor_cpu:>6.1f}x"
+    if got.get("rss_mb"):
+        cells += f"{got['rss_mb']:>8.0f}"
+    return cells
 
 
 def rss_check(workdir: Path, layouts, frames: int) -> None:
@@ -118,7 +191,7 @@ def rss_check(workdir: Path, layouts, frames: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--frames", type=float, default=2e6, help="candump log size (frames)")
+    ap.add_argument("--frames", type=float, default=6e6, help="candump log size (records)")
     ap.add_argument("--binary-frames", type=float, default=3e5, help="BLF / ASC log size")
     ap.add_argument(
         "--anchor-frames",
@@ -127,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         help="frames the python-can + cantools anchor decodes",
     )
     ap.add_argument("--rss", action="store_true", help="also the 10M-frame peak RSS check")
+    ap.add_argument("--skip-readers", action="store_true", help="no BLF / ASC reader rows")
     ap.add_argument("--rss-frames", type=float, default=1e7)
     ap.add_argument("--workdir", default=tempfile.gettempdir())
     args = ap.parse_args(argv)
@@ -135,42 +209,53 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     db = layout.load_database()
     layouts, _ = layout.compile_database(db, skip_unsupported=True)
+    pipeline.tune_malloc()
     n = int(args.frames)
     nb = int(args.binary_frames)
     print(
         f"python {sys.version.split()[0]}, python-can {can.__version__}, "
         f"{os.cpu_count()} CPUs; logs in {work}"
     )
-    print(f"  {'':<50}{'frames':>11}{'time':>11}{'rate':>13} vs anchor")
-    print("  (ours: best of 3 runs; anchors: one run on the first --anchor-frames frames)")
+    print(f"load average {os.getloadavg()[0]:.1f} (2 cores: figures above ~2 are disturbed)")
     try:
-        log = work / "bench.log"
-        synth.write_candump(log, layouts, n, seed=1)
-        print(f"candump .log ({log.stat().st_size / 1e6:.0f} MB, project DBC, all 19 messages)")
-        an, at = anchor_candump(log, db, args.anchor_frames)
-        anchor = _rate(an, at)
-        print(_row("python-can LogReader + cantools decode_message", an, at, None))
-        for workers in (1, 2):
-            fn, ft = ours_decode(log, db, workers, None)
-            print(
-                _row(
-                    f"decode, {workers} thread{'s' if workers > 1 else ''}, summary only",
-                    fn,
-                    ft,
-                    anchor,
-                )
-            )
-        out = work / "parquet"
+        logs = []
         for label, kw in (
-            ("zstd (default)", {}),
-            ("uncompressed", {"compression": None, "use_dictionary": False}),
+            ("clean", {}),
+            ("5 % malformed (39-byte payloads)", {"malformed_every": 20}),
+            ("30 % BAM traffic (EC1 from 200 SAs)", {"tp_fraction": 0.3}),
         ):
-            fn, ft = ours_decode(log, db, 2, out, **kw)
-            size = sum(p.stat().st_size for p in out.glob("*")) / 1e6
-            print(_row(f"decode -> Parquet, {label}, {size:.0f} MB", fn, ft, anchor))
-            for p in out.glob("*"):
-                p.unlink()
-        log.unlink()
+            path = work / f"bench_{len(logs)}.log"
+            counts = synth.write_candump_mix(path, layouts, n, seed=1, **kw)
+            logs.append((label, path, counts))
+        an, at, ac = anchor_candump(logs[0][1], db, args.anchor_frames)
+        anchor, anchor_cpu = _rate(an, at), _rate(an, ac)
+        print(
+            f"anchor: python-can LogReader + cantools decode_message, {an:,} frames: "
+            f"{anchor / 1e6:.3f} M frames/s wall, {anchor_cpu / 1e6:.3f} M per CPU-s"
+        )
+        print(
+            f"  {'candump log -> Parquet (zstd)':<44}{'records':>11}{'wall':>8}{'M/s':>7}"
+            f"{'x anchor':>9}{'CPU s':>8}{'M/CPU-s':>9}{'x':>7}{'RSS MB':>8}"
+        )
+        out = work / "parquet"
+        for label, path, counts in logs:
+            records = counts["records"]
+            size = path.stat().st_size / 1e6
+            print(f"{label} ({records / 1e6:.1f}M records, {size:.0f} MB)")
+            for run in ("first", "again"):
+                got = cli_run(path, out, work / "cache")
+                if got["rc"] not in (0,):
+                    print(f"  CLI failed ({got['rc']}): {got['err'][-500:]}")
+                    break
+                print(_cli_row(f"ecoshift decode CLI process ({run} run)", records, got, anchor,
+                               anchor_cpu))  # fmt: skip
+            fn, ft, fc = in_process(path, db, out)
+            got = {"wall": ft, "cpu": fc, "rss_mb": None}
+            print(_cli_row("in process (decode_logs, no start-up)", fn, got, anchor, anchor_cpu))
+            path.unlink()
+        for d in (out, work / "cache"):
+            if d.exists():
+                shutil.rmtree(d)
 
         batch = synth.random_frames(layouts, nb, seed=2, start_s=1_700_000_000.0)
         msgs = [
@@ -190,7 +275,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         ]
-        for suffix in (".blf", ".asc"):
+        for suffix in () if args.skip_readers else (".blf", ".asc"):
             path = work / f"bench{suffix}"
             with can.Logger(str(path)) as w:
                 for m in msgs:

@@ -27,8 +27,10 @@ _NOT_BAM = 6
 MAX_PAYLOAD = 255 * 7
 _T1 = tp.T1_S
 _CONTROL_BAM = tp.CONTROL_BAM
-#: chunks with fewer transport frames than this run the loop uncompiled (no numba import)
-JIT_MIN_FRAMES = 2000
+#: Compile the loop (importing numba and loading the cached kernel: ~0.7 s of CPU) only for
+#: runs expected to carry at least this many transport frames; uncompiled the loop costs
+#: ~7 us per frame, compiled ~0.06 us, so below ~100k frames plain Python is cheaper.
+JIT_MIN_FRAMES = 100_000
 
 
 def _kernel(
@@ -150,11 +152,14 @@ class BamState:
         self.completed: Counter = Counter()
         self.unusable_pgn = 0
         self.frames = 0
+        self.use_jit: bool | None = None
 
-    def feed(self, ts, ids, lengths, data, width: int = 64):
+    def feed(self, ts, ids, lengths, data, width: int = 64, expected: int | None = None):
         """Reassemble; returns (t, can_id, length, data (m, width)) of completed transfers.
 
-        Transfers whose PGN does not fit 18 bits are counted (``unusable_pgn``), not returned.
+        ``expected``: transport frames the whole run is expected to carry (decides, once,
+        whether to compile the loop; default: this chunk's). Transfers whose PGN does not fit
+        18 bits are counted (``unusable_pgn``), not returned.
         """
         n = ts.shape[0]
         self.frames += n
@@ -164,7 +169,9 @@ class BamState:
         out_pgn = np.zeros(cap, np.int64)
         out_len = np.zeros(cap, np.int64)
         out_data = np.zeros((cap, width), np.uint8)
-        fn = _compiled() if (n >= JIT_MIN_FRAMES or _jitted is not None) else _kernel
+        if self.use_jit is None:
+            self.use_jit = _jitted is not None or (expected or n) >= JIT_MIN_FRAMES
+        fn = _compiled() if self.use_jit else _kernel
         done = fn(
             np.ascontiguousarray(ts, np.float64),
             np.ascontiguousarray(ids, np.int64),

@@ -225,14 +225,18 @@ class Transport:
     any other frame; aborted and unfinished transfers are counted in the summary.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, total_bytes: int = 0) -> None:
         from canlog.bam import BamState
 
         self.state = BamState()
+        self.total_bytes = total_bytes
 
-    def feed(self, tp) -> FrameBatch | None:
+    def feed(self, tp, source_bytes: int = 0) -> FrameBatch | None:
         ts, ids, lengths, data = tp
-        t, cid, size, payload = self.state.feed(ts, ids, lengths, data)
+        expected = None
+        if source_bytes and self.total_bytes:  # this chunk's share of transport, run-wide
+            expected = int(ts.shape[0] * max(self.total_bytes / source_bytes, 1.0))
+        t, cid, size, payload = self.state.feed(ts, ids, lengths, data, expected=expected)
         if not t.shape[0]:
             return None
         n = t.shape[0]
@@ -321,7 +325,7 @@ def decode_logs(
         if not os.path.exists(p):
             raise FileNotFoundError(f"{p}: no such log file")
     bar = _progress_bar(paths, options)
-    transport = Transport()
+    transport = Transport(sum(os.path.getsize(p) for p in paths))
     start = time.perf_counter()
     pool = ThreadPoolExecutor(options.workers) if options.workers > 1 else None
     try:
@@ -397,9 +401,10 @@ def _consume(
     res: ChunkResult, summary: DecodeSummary, fstats: FileStats, sinks, bar, transport, decoder
 ) -> None:
     tp = res.tp
+    source_bytes = res.batch.source_bytes if res.batch is not None else 0
     _merge(res, summary, fstats, sinks, bar)
     if tp is not None:
-        assembled = transport.feed(tp)
+        assembled = transport.feed(tp, source_bytes)
         if assembled is not None:
             _merge(decoder.decode_batch(assembled), summary, None, sinks, None)
 
