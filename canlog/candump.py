@@ -347,8 +347,10 @@ _HEX_PAIRS, _DEC_PAIRS = _pair_luts()
 def _hex_bytes(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(n, 2k)`` hex characters -> ``(n, k)`` bytes and a per-row ok flag."""
     vals = _HEX_PAIRS[c.view("<u2")]
-    bad = vals > 255
-    ok = ~bad.any(axis=1) if bad.any() else np.ones(c.shape[0], bool)
+    if vals.shape[1] and vals.max() > 255:  # one reduction; the per-row mask only when needed
+        ok = ~(vals > 255).any(axis=1)
+    else:
+        ok = np.ones(c.shape[0], bool)
     return vals.astype(np.uint8), ok
 
 
@@ -388,9 +390,8 @@ def _decimal(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         c = c[:, 1:]
     if c.shape[1]:
         vals = _DEC_PAIRS[c.view("<u2")]
-        bad = vals > 99
-        if bad.any():
-            ok &= ~bad.any(axis=1)
+        if vals.max() > 99:
+            ok &= ~(vals > 99).any(axis=1)
         for j in range(vals.shape[1]):
             acc *= 100
             acc += vals[:, j]
