@@ -131,7 +131,10 @@ def _compiled():
     if _jitted is None:
         import numba
 
-        _jitted = numba.njit(cache=True, nogil=True)(_kernel)
+        try:
+            _jitted = numba.njit(cache=True, nogil=True)(_kernel)
+        except RuntimeError:  # no writable cache location: compile every run instead
+            _jitted = numba.njit(cache=False, nogil=True)(_kernel)
     return _jitted
 
 
