@@ -7,7 +7,6 @@ row groups. numpy releases the GIL in its loops, so two worker threads use both 
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import sys
 import time
@@ -15,16 +14,14 @@ from collections import Counter, deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 
-from canlog import matching, sources
+from canlog import dbcload, matching, sources
 from canlog.decoded import MessageChunk, MessageTable
 from canlog.frames import KIND_ERROR, KIND_REMOTE, FrameBatch
 from canlog.summary import DecodeSummary, FileStats, MessageStats
 from canlog.vdecode import MessageDecoder
-from controller import layout
 
 
 @dataclass(frozen=True)
@@ -48,6 +45,9 @@ class DecodeOptions:
     """ASC: add the header's start time (python-can's ``relative_timestamp=False``)."""
     progress: bool | None = None
     """tqdm bar on stderr; None: only for inputs over 64 MB on a terminal."""
+    strict_dbc: bool = False
+    """Refuse a DBC that loads only by ignoring entries (unused ``VAL_``, DLC-0
+    pseudo-messages; ``canlog.dbcload``) and use cantools' strict checks."""
 
     def __post_init__(self) -> None:
         if self.match is not None and self.match not in matching.MATCH_MODES:
@@ -69,6 +69,8 @@ class ChunkResult:
     messages: dict[str, MessageChunk] = field(default_factory=dict)
     frames_by_message: dict[str, int] = field(default_factory=dict)
     wrong_length: dict[str, Counter] = field(default_factory=dict)
+    padded: dict[str, int] = field(default_factory=dict)
+    """J1939 frames shorter than their >8-byte DBC message, decoded padded with 0xFF."""
     status: dict[str, dict[str, dict[str, int]]] = field(default_factory=dict)
     sa_counts: dict[str, np.ndarray] = field(default_factory=dict)
     batch: FrameBatch | None = None
@@ -79,23 +81,17 @@ class ChunkResult:
 
 
 class Decoder:
-    """Compiled DBC + match plan: decodes FrameBatches (thread-safe, no mutable state)."""
+    """Compiled DBC + match plan: decodes FrameBatches (thread-safe, no mutable state).
+
+    ``db``: a cantools Database or a ``canlog.dbcload.CompiledDbc``.
+    """
 
     def __init__(self, db, options: DecodeOptions = DecodeOptions()) -> None:
         self.options = options
-        self.layouts, self.skipped = layout.compile_database(db, skip_unsupported=True)
-        stubs = []
-        for m in db.messages:
-            if m.name in self.skipped:
-                stubs.append(
-                    SimpleNamespace(
-                        name=m.name,
-                        frame_id=m.frame_id,
-                        is_extended=m.is_extended_frame,
-                        j1939=m.protocol == "j1939" and m.is_extended_frame,
-                    )
-                )
-        self.targets = list(self.layouts) + stubs
+        compiled = db if isinstance(db, dbcload.CompiledDbc) else dbcload.compile_db(db)
+        self.compiled = compiled
+        self.layouts, self.skipped = compiled.layouts, compiled.skipped
+        self.targets = list(self.layouts) + list(compiled.stubs)
         self.mode = options.match or matching.default_mode(self.layouts)
         self.matcher = matching.Matcher(self.targets, self.mode)
         self.decoders = [MessageDecoder(m) for m in self.layouts]
@@ -178,17 +174,36 @@ class Decoder:
             msg = dec.msg
             res.frames_by_message[msg.name] = int(idx.shape[0])
             lengths = batch.length[idx]
-            good = lengths >= msg.length if self.options.accept_long_frames else None
             exact = lengths == msg.length
+            short = None
             if not exact.all():
-                wrong = lengths[~exact]
-                res.wrong_length[msg.name] = Counter(
-                    {int(v): int(c) for v, c in enumerate(np.bincount(wrong)) if c}
-                )
-                idx = idx[good if good is not None else exact]
+                ok = lengths >= msg.length if self.options.accept_long_frames else exact
+                if msg.j1939 and msg.length > 8:
+                    # J1939 multi-packet PGs (DM1...) are variable length: a single frame or a
+                    # shorter transfer carries the first bytes, the rest is "not available"
+                    short = lengths < msg.length
+                    if short.any():
+                        res.padded[msg.name] = int(np.count_nonzero(short))
+                        ok = ok | short
+                    else:
+                        short = None
+                wrong = lengths[~(exact if short is None else exact | short)]
+                if wrong.shape[0]:
+                    res.wrong_length[msg.name] = Counter(
+                        {int(v): int(c) for v, c in enumerate(np.bincount(wrong)) if c}
+                    )
+                idx = idx[ok]
+                if short is not None:
+                    short = short[ok]
             if msg.name not in self.selected or not idx.shape[0]:
                 continue
             rows = dec.rows(batch.data, idx)
+            if short is not None:
+                sel = np.flatnonzero(short)
+                pad = np.arange(rows.shape[1])[None, :] >= batch.length[idx[sel]][:, None]
+                sub = rows[sel]
+                sub[pad] = 0xFF
+                rows[sel] = sub
             cols, status = dec.decode(rows)
             sa = da = None
             if msg.j1939:
@@ -203,36 +218,41 @@ class Decoder:
 
 
 class Transport:
-    """J1939 BAM reassembly across chunks (``controller.tp.BamReassembler``), in log order.
+    """J1939 BAM reassembly across chunks (``canlog.bam``: ``controller.tp``'s rules), in log
+    order.
 
     Completed transfers become frames of their PGN (e.g. EC1's 40 bytes) and are decoded like
     any other frame; aborted and unfinished transfers are counted in the summary.
     """
 
-    def __init__(self) -> None:
-        from controller.tp import BamReassembler
+    def __init__(self, total_bytes: int = 0) -> None:
+        from canlog.bam import BamState
 
-        self.bam = BamReassembler()
-        self.priority: dict[int, int] = {}
+        self.state = BamState()
+        self.total_bytes = total_bytes
 
-    def feed(self, tp) -> FrameBatch | None:
-        from canlog.frames import FrameListBuilder
-        from controller import j1939
-
-        out = FrameListBuilder()
+    def feed(self, tp, source_bytes: int = 0) -> FrameBatch | None:
         ts, ids, lengths, data = tp
-        for t, cid, n, row in zip(ts.tolist(), ids.tolist(), lengths.tolist(), data):
-            if ((cid >> 16) & 0xFF) == 0xEC:
-                self.priority[cid & 0xFF] = (cid >> 26) & 7
-            got = self.bam.feed(cid, row[:n].tobytes(), t)
-            if got is not None:
-                pgn, sa, payload = got
-                fid = j1939.frame_id(self.priority.get(sa, 6), pgn, sa)
-                out.add(t, fid, True, payload)
-        return out.build() if len(out) else None
+        expected = None
+        if source_bytes and self.total_bytes:  # this chunk's share of transport, run-wide
+            expected = int(ts.shape[0] * max(self.total_bytes / source_bytes, 1.0))
+        t, cid, size, payload = self.state.feed(ts, ids, lengths, data, expected=expected)
+        if not t.shape[0]:
+            return None
+        n = t.shape[0]
+        return FrameBatch(
+            timestamp_s=t,
+            can_id=cid,
+            is_extended=np.ones(n, bool),
+            length=np.minimum(size, 255).astype(np.uint8),
+            data=payload,
+            kind=np.zeros(n, np.uint8),
+            channel=np.zeros(n, np.uint16),
+            channels=[""],
+        )
 
     def finish(self) -> None:
-        self.bam.expire(float("inf"))
+        self.state.finish()
 
 
 def gap_limit_s(msg) -> float | None:
@@ -287,19 +307,25 @@ def decode_logs(
     cannot be opened as its format (the message names it); bad lines and blocks inside a file
     are reported in the summary, never raised.
     """
-    db = dbc if hasattr(dbc, "messages") else layout.load_database(dbc, strict=False)
+    if hasattr(dbc, "messages") or isinstance(dbc, dbcload.CompiledDbc):
+        db = dbc
+    else:
+        db = dbcload.compile_file(dbc, strict=options.strict_dbc)
     decoder = Decoder(db, options)
+    report = decoder.compiled.report
     sinks = sinks or []
     for s in sinks:
         s.open(decoder)
     summary = _new_summary(decoder, dbc)
+    if report:
+        summary.dbc_ignored = report
     paths = [str(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     for p in paths:
         sources.detect_format(p)
         if not os.path.exists(p):
             raise FileNotFoundError(f"{p}: no such log file")
     bar = _progress_bar(paths, options)
-    transport = Transport()
+    transport = Transport(sum(os.path.getsize(p) for p in paths))
     start = time.perf_counter()
     pool = ThreadPoolExecutor(options.workers) if options.workers > 1 else None
     try:
@@ -324,8 +350,18 @@ def decode_logs(
         if bar is not None:
             bar.close()
     transport.finish()
-    summary.transport_completed.update(transport.bam.stats.completed)
-    summary.transport_aborted.update(transport.bam.stats.aborted)
+    summary.transport_completed.update(transport.state.completed)
+    summary.transport_aborted.update(transport.state.aborted)
+    if transport.state.not_bam:
+        summary.notes.append(
+            f"{transport.state.not_bam} TP.CM frames to global were not BAM announcements "
+            "(RTS/CTS control bytes; connection-mode transport is not reassembled)"
+        )
+    if transport.state.unusable_pgn:
+        summary.notes.append(
+            f"{transport.state.unusable_pgn} BAM transfers announced a PGN above 0x3FFFF "
+            "(not decodable)"
+        )
     summary.elapsed_s = time.perf_counter() - start
     for s in sinks:
         summary.outputs.extend(s.close())
@@ -341,7 +377,10 @@ def decode_file(path, dbc, options: DecodeOptions = DecodeOptions()):
 
 
 def _new_summary(decoder: Decoder, dbc) -> DecodeSummary:
-    name = str(dbc) if isinstance(dbc, (str, Path)) else "<database>"
+    if isinstance(dbc, (str, Path)):
+        name = str(dbc)
+    else:
+        name = dbc.name if isinstance(dbc, dbcload.CompiledDbc) else "<database>"
     s = DecodeSummary(dbc=name, match_mode=decoder.mode)
     for m in decoder.layouts:
         s.messages[m.name] = MessageStats(
@@ -362,9 +401,10 @@ def _consume(
     res: ChunkResult, summary: DecodeSummary, fstats: FileStats, sinks, bar, transport, decoder
 ) -> None:
     tp = res.tp
+    source_bytes = res.batch.source_bytes if res.batch is not None else 0
     _merge(res, summary, fstats, sinks, bar)
     if tp is not None:
-        assembled = transport.feed(tp)
+        assembled = transport.feed(tp, source_bytes)
         if assembled is not None:
             _merge(decoder.decode_batch(assembled), summary, None, sinks, None)
 
@@ -378,12 +418,14 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
         for s in sinks:
             s.write(res)
         return
-    if batch.relative_lines:
-        base = fstats.records
-        batch.bad = [
-            dataclasses.replace(b, line=b.line + base) if b.line is not None else b
-            for b in batch.bad
-        ]
+    base = fstats.records if batch.relative_lines else 0
+    if res.frames:
+        ts = batch.timestamp_s
+        back = int(np.count_nonzero(ts[1:] < ts[:-1]))
+        if fstats.last_ts is not None and ts[0] < fstats.last_ts:
+            back += 1
+        fstats.backwards += back
+        fstats.last_ts = float(ts[-1])
     summary.frames += res.frames
     summary.other_channel_frames += res.other_channel
     summary.remote_frames += res.remote
@@ -391,11 +433,13 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
     summary.unknown.update(res.unknown)
     summary.unsupported.update(res.unsupported)
     summary.channels.update(res.channels)
-    summary.add_bad(batch.bad)
+    summary.add_bad(batch.bad, base, batch.bad_blocks)
     fstats.records += batch.records
     fstats.frames += res.frames + res.other_channel
-    fstats.bad += len(batch.bad)
+    fstats.bad += batch.bad_count
     fstats.skipped_records += batch.skipped_records
+    if batch.other_kinds:
+        fstats.other_kinds.update(batch.other_kinds)
     _merge_messages(res, summary)
     res.batch = None  # free the frames before the sinks allocate
     for s in sinks:
@@ -408,6 +452,8 @@ def _merge(res: ChunkResult, summary: DecodeSummary, fstats, sinks, bar) -> None
 def _merge_messages(res: ChunkResult, summary: DecodeSummary) -> None:
     for name, count in res.frames_by_message.items():
         summary.messages[name].frames += count
+    for name, count in res.padded.items():
+        summary.messages[name].padded += count
     for name, wrong in res.wrong_length.items():
         summary.messages[name].wrong_length.update(wrong)
     for name, chunk in res.messages.items():
@@ -446,6 +492,14 @@ def _progress_bar(paths: list[str], options: DecodeOptions):
 
 
 def _finish_notes(summary: DecodeSummary) -> None:
+    summary.check_timing()
+    back = [f for f in summary.files if f.backwards]
+    if back:
+        summary.notes.append(
+            "timestamps step backwards ("
+            + ", ".join(f"{Path(f.path).name}: {f.backwards} times" for f in back)
+            + "); frames are kept in file order"
+        )
     for m in summary.messages.values():
         if m.backwards:
             summary.notes.append(
