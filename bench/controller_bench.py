@@ -15,6 +15,7 @@ to a temporary file (same graph and cost as a trained one).
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import math
 import tempfile
@@ -62,16 +63,16 @@ def _percentiles(ns) -> tuple[float, float]:
     return float(ns[len(ns) // 2]), float(ns[int(len(ns) * 0.99)])
 
 
-def bench_ecoshift(periods, policy: OnnxPolicy) -> list[int]:
+def bench_ecoshift(periods, infer) -> list[int]:
+    """decode -> obs -> ``infer(v, a, a_des, gear) -> (torque_norm, gear_idx)`` -> encode."""
     codec = Codec.load()
     pedals = PedalMap()
-    mask = np.ones((1, 3), np.float32)
-    obs = np.zeros((1, 4), np.float32)
     _tsc1, tc1, _xbr = codec["TSC1"], codec["TC1"], codec["XBR"]
     tsc1_vals = [2, 0, 3, None, 0.0, 7, 31, 0.0, 0, 0]
     tc1_vals = [None] * len(tc1.layout.signals)
     tc1_idx = tc1.index["TransRequestedGear"]
     xbr_vals = [0.0, 0, 3, 0, 0.0, 0, 0]
+    gears = ("Downshift1", "HoldCurrentGear", "Upshift1")
     decode = codec.decode
     accel_fs, brake_fs = pedals.accel_full_scale_mps2, pedals.brake_full_scale_mps2
     clock = time.perf_counter_ns
@@ -85,22 +86,58 @@ def bench_ecoshift(periods, policy: OnnxPolicy) -> list[int]:
             d[m.message.layout.name] = m
         acc = d["EEC2"].values[4] or 0.0
         brk = d["EBC1"].values[4] or 0.0
-        obs[0, 0] = (d["CCVS1"].values[4] or 0.0) / 3.6
-        obs[0, 1] = d["ACCS"].values[1] or 0.0
-        obs[0, 2] = -brk / 100.0 * brake_fs if brk > 0.0 else acc / 100.0 * accel_fs
-        obs[0, 3] = d["ETC2"].values[0] or 1.0
-        mean, _std, logits = policy._run(obs, mask)
-        pct = min(max(float(mean[0]) * 40.0 + 20.0, 0.0), 100.0)
+        mean, gear_idx = infer(
+            (d["CCVS1"].values[4] or 0.0) / 3.6,
+            d["ACCS"].values[1] or 0.0,
+            -brk / 100.0 * brake_fs if brk > 0.0 else acc / 100.0 * accel_fs,
+            d["ETC2"].values[0] or 1.0,
+        )
+        pct = min(max(mean * 40.0 + 20.0, 0.0), 100.0)
         whole = math.floor(pct)
         tsc1_vals[4] = whole
         tsc1_vals[7] = round((pct - whole) / 0.125) * 0.125 if pct - whole < 0.875 else 0.875
         codec.encode("TSC1", tsc1_vals, counter=counter)
         counter = (counter + 1) % 8
-        tc1_vals[tc1_idx] = ("Downshift1", "HoldCurrentGear", "Upshift1")[int(logits[0].argmax())]
+        tc1_vals[tc1_idx] = gears[gear_idx]
         tc1.encode_values(tc1_vals)
         codec.encode("XBR", xbr_vals, counter=counter)
         out.append(clock() - t0)
     return out
+
+
+def ort_infer(policy: OnnxPolicy):
+    """onnxruntime through the policy's pre-bound IOBinding (what OnnxPolicy runs per cycle)."""
+    obs, mask = policy._obs1, policy._mask1
+    mask[...] = 1.0
+    io, sess, out = policy._io1, policy._sess, policy._out1
+    mean_out, logits_out = out["torque_mean"], out["gear_logits"]
+
+    def infer(v, a, ades, gear):
+        obs[0, 0], obs[0, 1], obs[0, 2], obs[0, 3] = v, a, ades, gear
+        sess.run_with_iobinding(io)
+        return float(mean_out[0, 0]), int(logits_out[0].argmax())
+
+    return infer
+
+
+def c_infer(policy):
+    """The generated C through ctypes (what CPolicy runs per cycle)."""
+    c = policy.c
+    obs, mask, step, torque, gear = c.obs, c.mask, c.step, c.torque, c.gear
+    mask[0] = mask[1] = mask[2] = 1
+    dist = c.dist
+    del torque
+
+    def infer(v, a, ades, g):
+        obs[0], obs[1], obs[2], obs[3] = v, a, ades, g
+        step()
+        return dist.torque_mean, gear.value + 1
+
+    return infer
+
+
+def no_infer(v, a, ades, gear):
+    return 0.0, 1
 
 
 def bench_anchor(periods, torch_actor) -> list[int]:
@@ -180,42 +217,215 @@ def _actor_and_file(tmp: Path, policy: str | None):
     return actor, OnnxPolicy(path)
 
 
+def _interleaved(paths: dict, chunks: list, rounds: int = 5) -> dict[str, list[int]]:
+    """Run every path in turn on the same chunk of periods, ``rounds`` times, so a shared
+    machine's load swings hit all paths alike (the ratios stay meaningful while others run)."""
+    out: dict[str, list[int]] = {name: [] for name in paths}
+    for r in range(rounds):
+        chunk = chunks[r % len(chunks)]
+        for name, fn in paths.items():
+            out[name] += fn(chunk)
+    return out
+
+
+def bench_call(fn, n: int) -> list[int]:
+    clock = time.perf_counter_ns
+    out = []
+    for _ in range(n):
+        t0 = clock()
+        fn()
+        out.append(clock() - t0)
+    return out
+
+
+def controller_cycle_bench(periods, policy) -> list[int]:
+    """The controller process's own cycle on a trigger, minus the socket: BusInputs.ingest of
+    the period's frames, readings, ControlPipeline.cycle (observation, policy, actuation split,
+    supervisor) and the CommandEncoder frames (TSC1, XBR, TC1, EcoStatus)."""
+    import can
+
+    from controller.pipeline import ControlPipeline
+    from controller.run import BusInputs, CommandEncoder
+
+    codec = Codec.load()
+    inputs = BusInputs(codec)
+    enc = CommandEncoder(codec, policy.policy_id)
+    pipe = ControlPipeline(policy)
+    ec1 = codec.encode("EC1", {"EngReferenceTorque": 2400.0})
+    inputs.ingest(can.Message(arbitration_id=codec["EC1"].frame_id, data=ec1), 0.0)
+    msgs = [
+        [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
+        for frames in periods
+    ]
+    clock = time.perf_counter_ns
+    out = []
+    for k, frames in enumerate(msgs):
+        now = 0.1 * (k + 1)
+        t0 = clock()
+        for m in frames:
+            inputs.ingest(m, now)
+        res = pipe.cycle(inputs.readings(now))
+        cmd = res.command
+        enc.tsc1(cmd), enc.xbr(cmd), enc.tc1(cmd), enc.status(cmd, True)
+        out.append(clock() - t0)
+    return out
+
+
+def ort_option_sweep(model_bytes: bytes, n: int) -> list[tuple[str, float, float]]:
+    """onnxruntime ``run`` alone under the session options that could matter at batch 1."""
+    import onnxruntime as ort
+
+    obs, mask = np.zeros((1, 4), np.float32), np.ones((1, 3), np.float32)
+    feeds = {"obs": obs, "gear_mask": mask}
+
+    def session(**kw):
+        o = ort.SessionOptions()
+        o.intra_op_num_threads = kw.get("threads", 1)
+        o.inter_op_num_threads = 1
+        o.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        o.graph_optimization_level = kw.get("opt", ort.GraphOptimizationLevel.ORT_ENABLE_ALL)
+        o.enable_mem_pattern = kw.get("mem_pattern", False)
+        if "spin" in kw:
+            o.add_session_config_entry("session.intra_op.allow_spinning", kw["spin"])
+        o.log_severity_level = 3
+        return ort.InferenceSession(model_bytes, o, providers=["CPUExecutionProvider"])
+
+    rows = []
+    base = OnnxPolicy.__new__(OnnxPolicy)
+    for label, kw, bind in (
+        ("shipped: 1 thread, ENABLE_ALL, IOBinding", {}, True),
+        ("same, InferenceSession.run (no IOBinding)", {}, False),
+        ("graph optimisation off", {"opt": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}, True),
+        ("mem pattern on", {"mem_pattern": True}, True),
+        ("2 intra-op threads, spinning", {"threads": 2, "spin": "1"}, True),
+        ("2 intra-op threads, no spinning", {"threads": 2, "spin": "0"}, True),
+    ):
+        sess = session(**kw)
+        if bind:
+            base._sess = sess
+            base._bind_single()
+            fn = functools.partial(sess.run_with_iobinding, base._io1)
+        else:
+            fn = functools.partial(sess.run, None, feeds)
+        bench_call(fn, 200)
+        p50, p99 = _percentiles(bench_call(fn, n))
+        rows.append((label, p50, p99))
+    return rows
+
+
+def ort_profile(model_bytes: bytes, n: int = 2000) -> list[tuple[str, float]]:
+    """Mean µs per call by operator type, from onnxruntime's own profiler."""
+    import json
+    import os
+
+    import onnxruntime as ort
+
+    o = ort.SessionOptions()
+    o.intra_op_num_threads = o.inter_op_num_threads = 1
+    o.enable_profiling = True
+    o.log_severity_level = 3
+    with tempfile.TemporaryDirectory() as tmp:
+        o.profile_file_prefix = os.path.join(tmp, "ort")
+        sess = ort.InferenceSession(model_bytes, o, providers=["CPUExecutionProvider"])
+        feeds = {"obs": np.zeros((1, 4), np.float32), "gear_mask": np.ones((1, 3), np.float32)}
+        for _ in range(n):
+            sess.run(None, feeds)
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    by_op: dict[str, float] = {}
+    total_run = 0.0
+    for e in events:
+        if e.get("cat") == "Node" and e["name"].endswith("_kernel_time"):
+            op = e.get("args", {}).get("op_name", "?")
+            by_op[op] = by_op.get(op, 0.0) + e["dur"]
+        elif e.get("cat") == "Session" and e["name"] == "model_run":
+            total_run += e["dur"]
+    rows = sorted(((op, us / n) for op, us in by_op.items()), key=lambda r: -r[1])
+    kernels = sum(us for _, us in rows)
+    return [("model_run (whole call)", total_run / n), ("sum of kernels", kernels), *rows]
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", help="policy file (default: export a fresh 3x256 actor)")
     p.add_argument("--cycles", type=int, default=5000)
+    p.add_argument(
+        "--no-ort-sweep", action="store_true", help="skip the onnxruntime option sweep/profile"
+    )
     args = p.parse_args()
     import torch
 
+    from controller.c_runtime import CPolicy, runtime_cflags
+
     torch.set_num_threads(1)
     periods = recorded_frames(args.cycles)
+    per_round = max(len(periods) // 5, 1)
     with tempfile.TemporaryDirectory() as tmp:
         actor, policy = _actor_and_file(Path(tmp), args.policy)
+        cpol = CPolicy(policy.path)
+        ort_fn, c_fn = ort_infer(policy), c_infer(cpol)
         gc.disable()
-        bench_ecoshift(periods[:300], policy)
-        ours = bench_ecoshift(periods, policy)
+        bench_ecoshift(periods[:300], ort_fn)
+        bench_ecoshift(periods[:300], c_fn)
         bench_anchor(periods[:100], actor)
-        theirs = bench_anchor(periods, actor)
-        t_infer = []
-        obs, mask = np.zeros((1, 4), np.float32), np.ones((1, 3), np.float32)
-        for _ in range(len(periods)):
-            t0 = time.perf_counter_ns()
-            policy._run(obs, mask)
-            t_infer.append(time.perf_counter_ns() - t0)
+        chunks = [periods[i : i + per_round] for i in range(0, len(periods), per_round)]
+        res = _interleaved(
+            {
+                "ort": lambda ch: bench_ecoshift(ch, ort_fn),
+                "c": lambda ch: bench_ecoshift(ch, c_fn),
+                "codec": lambda ch: bench_ecoshift(ch, no_infer),
+                "anchor": lambda ch: bench_anchor(ch, actor),
+                "ort_run": lambda ch: bench_call(
+                    lambda: policy._sess.run_with_iobinding(policy._io1), len(ch)
+                ),
+                "c_step": lambda ch: bench_call(cpol.c.step, len(ch)),
+                "ctl_c": lambda ch: controller_cycle_bench(ch, cpol),
+                "ctl_ort": lambda ch: controller_cycle_bench(ch, policy),
+            },
+            chunks,
+        )
+        sweep = [] if args.no_ort_sweep else ort_option_sweep(policy.path.read_bytes(), 3000)
+        prof = [] if args.no_ort_sweep else ort_profile(policy.path.read_bytes())
         gc.enable()
-    o50, o99 = _percentiles(ours)
-    a50, a99 = _percentiles(theirs)
-    i50, i99 = _percentiles(t_infer)
-    print(f"cycles: {len(periods)} (hudds baseline frames, {len(STATE)} state frames per cycle)")
-    print(f"{'path':<34} {'p50 us':>8} {'p99 us':>8}")
-    print(f"{'ecoshift (codec + onnxruntime)':<34} {o50:8.1f} {o99:8.1f}")
-    print(f"{'  of which onnxruntime run':<34} {i50:8.1f} {i99:8.1f}")
-    print(f"{'anchor (cantools + torch eager)':<34} {a50:8.1f} {a99:8.1f}")
-    print(f"ratio anchor/ecoshift: p50 {a50 / o50:.1f}x, p99 {a99 / o99:.1f}x")
+    pc = {k: _percentiles(v) for k, v in res.items() if v}
+    o50, o99 = pc["ort"]
+    c50, c99 = pc["c"]
+    a50, a99 = pc["anchor"]
     print(
-        f"targets p50 <= 30 us: {'met' if o50 <= 30 else 'MISSED'}; "
-        f"p99 <= 100 us: {'met' if o99 <= 100 else 'MISSED'}"
+        f"cycles: {len(periods)} (hudds baseline frames, {len(STATE)} state frames per cycle), "
+        "paths interleaved in 5 rounds"
     )
+    print(f"C library: {cpol.library} (cc {' '.join(runtime_cflags())})")
+    print(f"{'path: decode -> actor -> encode':<44} {'p50 us':>8} {'p99 us':>8}")
+    rows = (
+        ("ecoshift codec + C actor (ctypes)", "c"),
+        ("  of which C step (ctypes call)", "c_step"),
+        ("ecoshift codec + onnxruntime", "ort"),
+        ("  of which onnxruntime run (IOBinding)", "ort_run"),
+        ("  codec alone (7 decodes + 3 encodes)", "codec"),
+        ("anchor (cantools + torch eager)", "anchor"),
+        ("controller cycle, C (ingest..supervisor..encode)", "ctl_c"),
+        ("controller cycle, onnxruntime", "ctl_ort"),
+    )
+    for label, key in rows:
+        print(f"{label:<44} {pc[key][0]:8.1f} {pc[key][1]:8.1f}")
+    print(
+        f"ratio anchor/C: p50 {a50 / c50:.1f}x, p99 {a99 / c99:.1f}x; "
+        f"anchor/onnxruntime: p50 {a50 / o50:.1f}x, p99 {a99 / o99:.1f}x; "
+        f"onnxruntime/C: p50 {o50 / c50:.1f}x"
+    )
+    for name, (q50, q99) in (("C", (c50, c99)), ("onnxruntime", (o50, o99))):
+        print(
+            f"targets with {name}: p50 <= 30 us: {'met' if q50 <= 30 else 'MISSED'}; "
+            f"p99 <= 100 us: {'met' if q99 <= 100 else 'MISSED'}"
+        )
+    if sweep:
+        print("\nonnxruntime run alone, by session options (batch 1):")
+        for label, q50, q99 in sweep:
+            print(f"  {label:<44} {q50:8.1f} {q99:8.1f}")
+    if prof:
+        print("onnxruntime profile, mean us per call:")
+        for op, us in prof:
+            print(f"  {op:<44} {us:8.1f}")
 
 
 if __name__ == "__main__":

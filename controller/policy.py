@@ -188,11 +188,7 @@ class OnnxPolicy:
         self.control_period_s = float(self.metadata["control_period_s"])
         self.gear_decision_steps = int(self.metadata.get("gear_decision_steps", 1))
         self.gear_ratios = tuple(float(r) for r in self.metadata["gear_ratios"])
-        try:
-            self._sess = _session(model_bytes)
-        except Exception as exc:  # onnxruntime raises its own exception types
-            raise PolicyError(f"{path}: onnxruntime cannot load the model: {exc}") from exc
-        self._bind_single()
+        self._open_runtime(model_bytes)
         self._self_test()
 
     @property
@@ -303,6 +299,17 @@ class OnnxPolicy:
                     )
 
     # --- inference ------------------------------------------------------------------------------
+
+    runtime = "onnxruntime"
+    """What runs the actor: onnxruntime here, the generated C in ``c_runtime.CPolicy``."""
+
+    def _open_runtime(self, model_bytes: bytes) -> None:
+        """Start what runs the actor (a subclass may run the same graph elsewhere)."""
+        try:
+            self._sess = _session(model_bytes)
+        except Exception as exc:  # onnxruntime raises its own exception types
+            raise PolicyError(f"{self.path}: onnxruntime cannot load the model: {exc}") from exc
+        self._bind_single()
 
     def _bind_single(self) -> None:
         """Pre-bound buffers for the one-vehicle hot path: inputs are copied into fixed arrays

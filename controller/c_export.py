@@ -1,0 +1,655 @@
+"""The actor as dependency-free C99 (``ecoshift_policy.c`` / ``.h``), from a policy file.
+
+An ECU has no onnxruntime and no Python. This module reads the actor's weights out of the
+policy file (the ONNX graph of ``training/export.py``, read with the ``onnx`` package only: no
+torch, no onnxruntime) and writes C that computes the same action:
+
+* the observation normalisation ``(obs - mean) / std`` and the torque scaling
+  ``torque_nm = tanh(mean_pre) * torque_scale_nm`` are baked in as constants;
+* weights are ``static const`` arrays laid out ``[input][output]`` so each layer is a sequence
+  of axpy updates ``y[j] += w[i][j] * x[i]`` over ``j`` — the inner loop has no reduction, so
+  GCC vectorises it at ``-O2`` without reassociating float sums (a dot-product layout
+  ``y[j] = sum_i w[j][i] x[i]`` stays scalar unless ``-ffast-math``/``-O3`` is allowed);
+* the two heads are fused into one ``[hidden][8]`` matrix (2 torque + 3 gear columns, zero
+  padded to a multiple of the vector width);
+* no heap, no mutable globals, no library but ``<math.h>`` (``<stdint.h>`` for the types).
+
+One entry point::
+
+    int ecoshift_policy_step(const float obs[4], const uint8_t gear_mask[3],
+                             float *torque_nm, int8_t *gear_cmd, ecoshift_policy_dist *dist);
+
+It returns 0, or a non-zero ``ECOSHIFT_POLICY_E_*`` code with ``*torque_nm = 0`` and
+``*gear_cmd = 0`` (hold) when an input or an output is not finite; ``dist`` (may be NULL)
+receives the distribution the action came from: torque mean/std (normalised), the masked gear
+logits and the gear probabilities, as the controller's behaviour frames need them. The action is
+the deterministic one the controller takes without ``--explore``: the mean torque and the most
+probable allowed gear command (hold when the most probable is masked).
+
+The ``--int8`` variant stores each weight matrix as int8 with one float scale per output
+channel (symmetric, ``scale_j = max_i |w_ij| / 127``) and accumulates in float:
+``y[j] = b[j] + scale_j * sum_i q_ij x_i``. Its accuracy is measured, not assumed
+(``ecoshift export --c DIR --int8`` prints it against onnxruntime when a C compiler is there).
+
+The header carries the policy file's SHA-256 (``ECOSHIFT_POLICY_SHA256``, also returned by
+``ecoshift_policy_sha256()`` so a built library can be checked against the file it claims to
+implement), the control period, the gear decision period, the observation layout and the full
+metadata as a comment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ABI_VERSION = 1
+"""Bumped when the entry point's signature or ``ecoshift_policy_dist`` changes."""
+SOURCE_NAME = "ecoshift_policy.c"
+HEADER_NAME = "ecoshift_policy.h"
+HEAD_WIDTH = 8
+"""Fused head columns: [torque mean_pre, torque std_pre, gear down, hold, up, 0, 0, 0]."""
+UNROLL = 4
+"""Inputs consumed per sweep over a layer's outputs (when the input width is a multiple)."""
+CFLAGS_CHECK = ("-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic")
+"""The flags the generated source must build with, warning-free."""
+
+
+class CExportError(ValueError):
+    """The policy file cannot be turned into C; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class ActorWeights:
+    """The actor as plain arrays, read from a policy file (float32 throughout)."""
+
+    source: Path
+    sha256: str
+    obs_mean: np.ndarray  # [obs_dim]
+    obs_std: np.ndarray  # [obs_dim]
+    layers: tuple[tuple[np.ndarray, np.ndarray], ...]  # trunk: (W [in, out], b [out]), ELU after
+    elu_alpha: tuple[float, ...]
+    torque_w: np.ndarray  # [hidden, 2]
+    torque_b: np.ndarray  # [2]
+    gear_w: np.ndarray  # [hidden, 3]
+    gear_b: np.ndarray  # [3]
+    std_scale: float
+    std_floor: float
+    masked_logit: float
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs_mean.shape[0])
+
+    @property
+    def hidden(self) -> tuple[int, ...]:
+        return tuple(int(w.shape[1]) for w, _ in self.layers)
+
+    @property
+    def torque_scale_nm(self) -> float:
+        return float(self.metadata["torque_scale_nm"])
+
+    @property
+    def num_weights(self) -> int:
+        n = sum(w.size + b.size for w, b in self.layers)
+        return n + self.torque_w.size + self.torque_b.size + self.gear_w.size + self.gear_b.size
+
+
+def read_actor(policy_path: str | Path) -> ActorWeights:
+    """The weights, normalisation and metadata of a policy file's actor graph.
+
+    The graph must be the one ``training/export.py`` writes (Sub/Div normalisation, MatMul+Add
+    +Elu trunk, torque head Slice/Tanh/Sigmoid/Mul/Add, gear head Greater/Where mask); anything
+    else is refused with the node that did not fit, because C that silently computed a different
+    function would be worse than none. The manifest beside the file is checked first (size and
+    SHA-256), as the controller checks it.
+    """
+    import onnx
+    from onnx import numpy_helper
+
+    from controller.policy import OnnxPolicy, PolicyError
+
+    path = Path(policy_path)
+    try:
+        OnnxPolicy._verify_manifest(path)
+    except PolicyError as exc:
+        raise CExportError(str(exc)) from exc
+    data = path.read_bytes()
+    sha = hashlib.sha256(data).hexdigest()
+    try:
+        meta = OnnxPolicy._check_model(path, data)
+    except PolicyError as exc:
+        raise CExportError(str(exc)) from exc
+    model = onnx.load_from_string(data)
+    g = model.graph
+    init = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    nodes = list(g.node)
+
+    def fail(msg: str) -> CExportError:
+        return CExportError(f"{path}: not the ecoshift actor graph: {msg}")
+
+    def const(name: str) -> np.ndarray:
+        if name not in init:
+            raise fail(f"{name!r} is not a constant")
+        return np.asarray(init[name], dtype=np.float32)
+
+    def attr(node, name: str, default: float) -> float:
+        for a in node.attribute:
+            if a.name == name:
+                return float(onnx.helper.get_attribute_value(a))
+        return default
+
+    pos = 0
+
+    def take(op: str):
+        nonlocal pos
+        if pos >= len(nodes):
+            raise fail(f"graph ends where a {op} node was expected")
+        n = nodes[pos]
+        if n.op_type != op:
+            raise fail(f"node {pos} ({n.name or n.op_type}) is {n.op_type}, expected {op}")
+        pos += 1
+        return n
+
+    sub = take("Sub")
+    div = take("Div")
+    if sub.input[0] != "obs" or div.input[0] != sub.output[0]:
+        raise fail("normalisation is not (obs - mean) / std")
+    mean, std = const(sub.input[1]), const(div.input[1])
+    h = div.output[0]
+    layers, alphas = [], []
+    while pos < len(nodes) and nodes[pos].op_type == "MatMul":
+        mm = nodes[pos]
+        if pos + 2 < len(nodes) and nodes[pos + 2].op_type == "Elu":
+            if mm.input[0] != h:
+                raise fail(f"{mm.name} does not read {h}")
+            take("MatMul")
+            add = take("Add")
+            elu = take("Elu")
+            if add.input[0] != mm.output[0] or elu.input[0] != add.output[0]:
+                raise fail(f"trunk layer at {mm.name} is not MatMul -> Add -> Elu")
+            layers.append((const(mm.input[1]), const(add.input[1])))
+            alphas.append(attr(elu, "alpha", 1.0))
+            h = elu.output[0]
+        else:
+            break
+    if not layers:
+        raise fail("no MatMul/Add/Elu trunk")
+    # torque head
+    mm = take("MatMul")
+    add = take("Add")
+    sl0, sl1 = take("Slice"), take("Slice")
+    tanh, sig, mul, add2 = take("Tanh"), take("Sigmoid"), take("Mul"), take("Add")
+    if mm.input[0] != h or add.input[0] != mm.output[0]:
+        raise fail("torque head does not read the trunk")
+    for s, (lo, hi) in ((sl0, (0, 1)), (sl1, (1, 2))):
+        got = (int(init[s.input[1]][0]), int(init[s.input[2]][0]), int(init[s.input[3]][0]))
+        if got != (lo, hi, 1):
+            raise fail(f"{s.name} slices {got}, expected columns [{lo}, {hi}) of axis 1")
+    if tanh.input[0] != sl0.output[0] or tanh.output[0] != "torque_mean":
+        raise fail("torque_mean is not tanh of head column 0")
+    if sig.input[0] != sl1.output[0] or mul.input[0] != sig.output[0]:
+        raise fail("torque_std is not an affine map of sigmoid(head column 1)")
+    if add2.input[0] != mul.output[0] or add2.output[0] != "torque_std":
+        raise fail("torque_std is not std_floor + std_scale * sigmoid(.)")
+    torque_w, torque_b = const(mm.input[1]), const(add.input[1])
+    std_scale, std_floor = float(const(mul.input[1])), float(const(add2.input[1]))
+    # gear head
+    mm = take("MatMul")
+    add = take("Add")
+    gt, where = take("Greater"), take("Where")
+    if mm.input[0] != h or add.input[0] != mm.output[0]:
+        raise fail("gear head does not read the trunk")
+    if gt.input[0] != "gear_mask" or abs(float(const(gt.input[1])) - 0.5) > 1e-7:
+        raise fail("gear mask is not gear_mask > 0.5")
+    if where.input[0] != gt.output[0] or where.input[1] != add.output[0]:
+        raise fail("gear_logits is not Where(allowed, logits, masked)")
+    if where.output[0] != "gear_logits":
+        raise fail("last node does not write gear_logits")
+    masked = float(const(where.input[2]))
+    if pos != len(nodes):
+        raise fail(f"{len(nodes) - pos} unexpected nodes after gear_logits")
+    gear_w, gear_b = const(mm.input[1]), const(add.input[1])
+
+    dims = [mean.shape[0]]
+    for w, b in layers:
+        if w.ndim != 2 or w.shape[0] != dims[-1] or b.shape != (w.shape[1],):
+            raise fail(f"layer shapes {w.shape} / {b.shape} do not chain from {dims[-1]}")
+        dims.append(w.shape[1])
+    if torque_w.shape != (dims[-1], 2) or gear_w.shape != (dims[-1], 3):
+        raise fail(f"head shapes {torque_w.shape}, {gear_w.shape} do not fit hidden {dims[-1]}")
+    arrays = [mean, std, torque_w, torque_b, gear_w, gear_b, *(a for wb in layers for a in wb)]
+    if not all(np.all(np.isfinite(a)) for a in arrays):
+        raise fail("a weight is not finite")
+    if np.any(std <= 0):
+        raise fail("obs_std has an entry <= 0")
+    return ActorWeights(
+        source=path,
+        sha256=sha,
+        obs_mean=mean,
+        obs_std=std,
+        layers=tuple(layers),
+        elu_alpha=tuple(alphas),
+        torque_w=torque_w,
+        torque_b=torque_b,
+        gear_w=gear_w,
+        gear_b=gear_b,
+        std_scale=std_scale,
+        std_floor=std_floor,
+        masked_logit=masked,
+        metadata=meta,
+    )
+
+
+# --------------------------------------------------------------------------- C rendering
+
+
+def _f(x: float) -> str:
+    """A float32 as a C float literal that reads back bit-exactly (9 significant digits)."""
+    s = f"{float(np.float32(x)):.9g}"
+    if "e" not in s and "." not in s and "n" not in s:
+        s += ".0"
+    return s + "f"
+
+
+def _array(values: np.ndarray, fmt=_f, per_line: int = 8) -> str:
+    """A C initializer: nested braces per row for a 2-D array (``-Wmissing-braces``)."""
+    values = np.asarray(values)
+    if values.ndim == 2:
+        rows = [_array(r, fmt, per_line).replace("\n", "\n    ") for r in values]
+        return "{\n    " + ",\n    ".join(rows) + "\n}"
+    flat = [fmt(v) for v in values.ravel()]
+    lines = [", ".join(flat[i : i + per_line]) for i in range(0, len(flat), per_line)]
+    return "{\n    " + ",\n    ".join(lines) + "\n}"
+
+
+def quantize_per_channel(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 per output channel (column): ``w ~ q * scale[None, :]``.
+
+    A column of zeros gets scale 1 (its q are all 0), so no division by zero reaches the C.
+    """
+    amax = np.abs(w).max(axis=0)
+    scale = np.where(amax > 0, amax / 127.0, 1.0).astype(np.float32)
+    q = np.clip(np.rint(w / scale[None, :]), -127, 127).astype(np.int8)
+    return q, scale
+
+
+def fused_head(a: ActorWeights) -> tuple[np.ndarray, np.ndarray]:
+    """[hidden, 8] head matrix and [8] bias: torque mean_pre, std_pre, gear down/hold/up, 0s."""
+    hid = a.hidden[-1]
+    w = np.zeros((hid, HEAD_WIDTH), np.float32)
+    b = np.zeros(HEAD_WIDTH, np.float32)
+    w[:, 0:2], b[0:2] = a.torque_w, a.torque_b
+    w[:, 2:5], b[2:5] = a.gear_w, a.gear_b
+    return w, b
+
+
+def _metadata_comment(meta: dict) -> str:
+    text = json.dumps(meta, indent=2, sort_keys=True)
+    return "\n".join(" * " + line.replace("*/", "* /") for line in text.splitlines())
+
+
+def render_header(a: ActorWeights, int8: bool) -> str:
+    """``ecoshift_policy.h``: the API, the policy's SHA-256 and metadata."""
+    meta = a.metadata
+    names = list(meta.get("obs_names", [f"obs{i}" for i in range(a.obs_dim)]))
+    layout = "\n".join(
+        f" *   obs[{i}] = {n} (mean {float(a.obs_mean[i]):.6g}, std {float(a.obs_std[i]):.6g})"
+        for i, n in enumerate(names)
+    )
+    variant = "int8" if int8 else "float32"
+    return f"""/* ecoshift_policy.h -- generated by `ecoshift export --c` from {a.source.name};
+ * do not edit.
+ *
+ * The ecoshift actor (hybrid MPO: Gaussian wheel torque x masked 3-way gear command) as
+ * dependency-free C99: no heap, no mutable globals, only <math.h> (and <stdint.h> types).
+ * Weights: {variant}{" (per-output-channel scales, float accumulation)" if int8 else ""}.
+ *
+ * Check a build against its policy file: ECOSHIFT_POLICY_SHA256 (and ecoshift_policy_sha256()
+ * of the built library) must equal `sha256sum {a.source.name}` and the manifest's "sha256".
+ *
+ * Observation layout (physical units; the normalisation is inside):
+{layout}
+ * gear_mask[3] = (down, hold, up), non-zero = allowed; hold must be allowed.
+ * Call once per control period (ECOSHIFT_POLICY_CONTROL_PERIOD_S); the controller allows
+ * shifts (down/up) only on every ECOSHIFT_POLICY_GEAR_DECISION_STEPS-th call, as trained.
+ *
+ * Policy metadata (the ONNX file's ecoshift.* properties):
+{_metadata_comment(meta)}
+ */
+#ifndef ECOSHIFT_POLICY_H
+#define ECOSHIFT_POLICY_H
+
+#include <stdint.h>
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+#define ECOSHIFT_POLICY_ABI_VERSION {ABI_VERSION}
+#define ECOSHIFT_POLICY_SHA256 "{a.sha256}"
+#define ECOSHIFT_POLICY_VARIANT "{variant}"
+#define ECOSHIFT_POLICY_OBS_DIM {a.obs_dim}
+#define ECOSHIFT_POLICY_NUM_GEAR_COMMANDS 3
+#define ECOSHIFT_POLICY_CONTROL_PERIOD_S {float(meta["control_period_s"])!r}
+#define ECOSHIFT_POLICY_GEAR_DECISION_STEPS {int(meta.get("gear_decision_steps", 1))}
+#define ECOSHIFT_POLICY_TORQUE_SCALE_NM {a.torque_scale_nm!r}
+#define ECOSHIFT_POLICY_NUM_WEIGHTS {a.num_weights}
+
+/* return codes of ecoshift_policy_step */
+#define ECOSHIFT_POLICY_OK 0
+#define ECOSHIFT_POLICY_E_INPUT 1  /* an obs entry is not finite, or hold is masked */
+#define ECOSHIFT_POLICY_E_OUTPUT 2 /* the network produced a non-finite value */
+
+/* The distribution the action came from (normalised torque units). */
+typedef struct ecoshift_policy_dist {{
+    float torque_mean;    /* tanh-bounded, in [-1, 1] */
+    float torque_std;     /* in [std_min, 1] */
+    float gear_logits[3]; /* masked entries exactly ECOSHIFT_POLICY_MASKED_LOGIT */
+    float gear_probs[3];  /* softmax of gear_logits */
+}} ecoshift_policy_dist;
+
+#define ECOSHIFT_POLICY_MASKED_LOGIT ({_f(a.masked_logit)})
+
+/* One control step: obs (physical units) and the feasible-shift mask in; wheel torque [N m]
+ * (mean torque x ECOSHIFT_POLICY_TORQUE_SCALE_NM) and gear command (-1 down, 0 hold, +1 up)
+ * out. dist may be NULL. Returns ECOSHIFT_POLICY_OK, or an error code with torque 0 and hold. */
+int ecoshift_policy_step(const float obs[ECOSHIFT_POLICY_OBS_DIM], const uint8_t gear_mask[3],
+                         float *torque_nm, int8_t *gear_cmd, ecoshift_policy_dist *dist);
+
+/* The SHA-256 (64 hex digits) of the policy file this source was generated from. */
+const char *ecoshift_policy_sha256(void);
+
+/* ECOSHIFT_POLICY_ABI_VERSION of the built library. */
+int ecoshift_policy_abi_version(void);
+
+#ifdef __cplusplus
+}}
+#endif
+
+#endif /* ECOSHIFT_POLICY_H */
+"""
+
+
+def render_source(a: ActorWeights, int8: bool) -> str:
+    """``ecoshift_policy.c``: constants and the step function."""
+    dims = [a.obs_dim, *a.hidden]
+    head_w, head_b = fused_head(a)
+    parts = [
+        f"/* ecoshift_policy.c -- generated by `ecoshift export --c` from {a.source.name} "
+        f"(sha256 {a.sha256}); do not edit. */",
+        '#include "ecoshift_policy.h"',
+        "",
+        "#include <math.h>",
+        "",
+        f"static const float OBS_MEAN[{a.obs_dim}] = {_array(a.obs_mean)};",
+        f"static const float OBS_STD[{a.obs_dim}] = {_array(a.obs_std)};",
+        "",
+    ]
+    mats = [*a.layers, (head_w, head_b)]
+    for k, (w, b) in enumerate(mats):
+        n_in, n_out = w.shape
+        name = f"L{k}" if k < len(a.layers) else "HEAD"
+        if int8:
+            q, s = quantize_per_channel(w)
+            parts.append(
+                f"static const int8_t {name}_Q[{n_in}][{n_out}] = "
+                f"{_array(q, fmt=lambda v: str(int(v)), per_line=16)};"
+            )
+            parts.append(f"static const float {name}_S[{n_out}] = {_array(s)};")
+        else:
+            parts.append(f"static const float {name}_W[{n_in}][{n_out}] = {_array(w)};")
+        parts.append(f"static const float {name}_B[{n_out}] = {_array(b)};")
+        parts.append("")
+
+    def dense(name: str, n_in: int, n_out: int, x: str, y: str) -> list[str]:
+        # y = b + x W as axpy updates over the n_out outputs (contiguous, no reduction), UNROLL
+        # inputs per sweep so y is loaded and stored once per UNROLL products: the sum order
+        # is fixed here in the source (((y + w0 x0) + w1 x1) + ...), the compiler only widens
+        # the j loop, which needs no reassociation.
+        u = UNROLL if n_in % UNROLL == 0 else 1
+        acc = "acc" if int8 else y
+        w = f"(float){name}_Q" if int8 else f"{name}_W"
+        terms = " + ".join(f"{w}[i + {k}][j] * x{k}" for k in range(u))
+        xs = ", ".join(f"x{k} = {x}[i + {k}]" for k in range(u))
+        init = "0.0f" if int8 else f"{name}_B[j]"
+        lines = [
+            f"    for (j = 0; j < {n_out}; ++j) {acc}[j] = {init};",
+            f"    for (i = 0; i < {n_in}; i += {u}) {{",
+            f"        const float {xs};",
+            f"        for (j = 0; j < {n_out}; ++j) {acc}[j] += {terms};",
+            "    }",
+        ]
+        if int8:
+            lines.append(
+                f"    for (j = 0; j < {n_out}; ++j) {y}[j] = acc[j] * {name}_S[j] + {name}_B[j];"
+            )
+        return lines
+
+    width = max(dims[1:])
+    body = [
+        "const char *ecoshift_policy_sha256(void) { return ECOSHIFT_POLICY_SHA256; }",
+        "",
+        "int ecoshift_policy_abi_version(void) { return ECOSHIFT_POLICY_ABI_VERSION; }",
+        "",
+        "static float elu(float x, float alpha) { return x > 0.0f ? x : alpha * expm1f(x); }",
+        "",
+        "int ecoshift_policy_step(const float obs[ECOSHIFT_POLICY_OBS_DIM], "
+        "const uint8_t gear_mask[3],",
+        "                         float *torque_nm, int8_t *gear_cmd, ecoshift_policy_dist *dist)",
+        "{",
+        f"    float xa[{width}], xb[{width}], head[{HEAD_WIDTH}];",
+    ]
+    if int8:
+        body.append(f"    float acc[{width}];")
+    body += [
+        "    float mean, std, logit[3], prob[3], zmax, zsum;",
+        "    int i, j, best;",
+        "    *torque_nm = 0.0f;",
+        "    *gear_cmd = 0;",
+        "    if (!gear_mask[1]) return ECOSHIFT_POLICY_E_INPUT;",
+        f"    for (i = 0; i < {a.obs_dim}; ++i) {{",
+        "        if (!isfinite(obs[i])) return ECOSHIFT_POLICY_E_INPUT;",
+        "        xa[i] = (obs[i] - OBS_MEAN[i]) / OBS_STD[i];",
+        "    }",
+    ]
+    cur, nxt = "xa", "xb"
+    for k in range(len(a.layers)):
+        body += dense(f"L{k}", dims[k], dims[k + 1], cur, nxt)
+        alpha = _f(a.elu_alpha[k])
+        body.append(f"    for (j = 0; j < {dims[k + 1]}; ++j) {nxt}[j] = elu({nxt}[j], {alpha});")
+        cur, nxt = nxt, cur
+    body += dense("HEAD", dims[-1], HEAD_WIDTH, cur, "head")
+    body += [
+        "    mean = tanhf(head[0]);",
+        f"    std = 1.0f / (1.0f + expf(-head[1])) * {_f(a.std_scale)} + {_f(a.std_floor)};",
+        "    for (j = 0; j < 3; ++j)",
+        "        logit[j] = gear_mask[j] ? head[2 + j] : ECOSHIFT_POLICY_MASKED_LOGIT;",
+        "    zmax = logit[0];",
+        "    for (j = 1; j < 3; ++j) if (logit[j] > zmax) zmax = logit[j];",
+        "    zsum = 0.0f;",
+        "    for (j = 0; j < 3; ++j) { prob[j] = expf(logit[j] - zmax); zsum += prob[j]; }",
+        "    best = 0;",
+        "    for (j = 0; j < 3; ++j) {",
+        "        prob[j] /= zsum;",
+        "        if (prob[j] > prob[best]) best = j;",
+        "    }",
+        "    if (!gear_mask[best]) best = 1;",
+        "    if (!(isfinite(mean) && isfinite(std) && isfinite(zsum)) || !(zsum > 0.0f))",
+        "        return ECOSHIFT_POLICY_E_OUTPUT;",
+        "    for (j = 0; j < 3; ++j) if (!isfinite(logit[j])) return ECOSHIFT_POLICY_E_OUTPUT;",
+        "    if (dist) {",
+        "        dist->torque_mean = mean;",
+        "        dist->torque_std = std;",
+        "        for (j = 0; j < 3; ++j) {",
+        "            dist->gear_logits[j] = logit[j];",
+        "            dist->gear_probs[j] = prob[j];",
+        "        }",
+        "    }",
+        f"    *torque_nm = mean * {_f(a.torque_scale_nm)};",
+        "    *gear_cmd = (int8_t)(best - 1);",
+        "    return ECOSHIFT_POLICY_OK;",
+        "}",
+        "",
+    ]
+    return "\n".join(parts + body)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass(frozen=True)
+class CExportReport:
+    """What :func:`export_c` wrote."""
+
+    source: Path
+    header: Path
+    sha256: str
+    int8: bool
+    weight_bytes: int
+    """Bytes of weight and scale constants in the generated source (what the ECU's flash holds)."""
+    num_weights: int
+
+
+def weight_bytes(a: ActorWeights, int8: bool) -> int:
+    """Flash bytes of the constants: int8 weights + float scales and biases, or float32."""
+    head_w, head_b = fused_head(a)
+    mats = [*a.layers, (head_w, head_b)]
+    n = 4 * (a.obs_mean.size + a.obs_std.size)
+    for w, b in mats:
+        n += (w.size + 4 * w.shape[1]) if int8 else 4 * w.size
+        n += 4 * b.size
+    return n
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def export_c(policy_path: str | Path, out_dir: str | Path, int8: bool = False) -> CExportReport:
+    """Write ``out_dir/ecoshift_policy.{c,h}`` for the policy file (float32 or int8 weights)."""
+    a = read_actor(policy_path)
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise CExportError(f"--c {out}: exists and is not a directory")
+    header, source = out / HEADER_NAME, out / SOURCE_NAME
+    _atomic_write_text(header, render_header(a, int8))
+    _atomic_write_text(source, render_source(a, int8))
+    return CExportReport(
+        source=source,
+        header=header,
+        sha256=a.sha256,
+        int8=int8,
+        weight_bytes=weight_bytes(a, int8),
+        num_weights=a.num_weights,
+    )
+
+
+def header_sha256(header_path: str | Path) -> str:
+    """The ``ECOSHIFT_POLICY_SHA256`` a generated header declares."""
+    p = Path(header_path)
+    for line in p.read_text().splitlines():
+        if line.startswith("#define ECOSHIFT_POLICY_SHA256 "):
+            return line.split('"')[1]
+    raise CExportError(f"{p}: no ECOSHIFT_POLICY_SHA256 line (not an ecoshift_policy.h)")
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="ecoshift export --c",
+        description=(
+            "Write the actor of a policy file as dependency-free C99 (ecoshift_policy.c/.h). "
+            "Needs no torch; with a C compiler on PATH the build is checked with "
+            f"`cc {' '.join(CFLAGS_CHECK)}` and compared with onnxruntime."
+        ),
+    )
+    p.add_argument("--c", required=True, type=Path, metavar="DIR", help="output directory")
+    p.add_argument(
+        "--policy", required=True, type=Path, help="policy file P.onnx (with P.manifest.json)"
+    )
+    p.add_argument("--int8", action="store_true", help="int8 weights, per-output-channel scales")
+    p.add_argument(
+        "--check-states",
+        type=int,
+        default=10_000,
+        help="random states compared with onnxruntime after the build (0: no check)",
+    )
+    return p
+
+
+def report_lines(rep: CExportReport, acc: dict | None) -> list[str]:
+    """Human-readable export summary (also used by training.export for --checkpoint --c)."""
+    kind = "int8 (per-channel)" if rep.int8 else "float32"
+    lines = [
+        f"wrote {rep.source} and {rep.header}: {kind}, {rep.num_weights} parameters, "
+        f"{rep.weight_bytes / 1024:.1f} KiB of constants, policy sha256 {rep.sha256}"
+    ]
+    if acc is not None:
+        lines.append(
+            f"  built with cc {' '.join(CFLAGS_CHECK)}: warning-free; vs onnxruntime on "
+            f"{acc['states']} random states:"
+        )
+        lines.append(
+            f"    torque mean max abs diff {acc['torque_mean/max_abs_diff']:.3e} "
+            f"(max rel {acc['torque_mean/max_rel_diff']:.3e}), "
+            f"std max abs diff {acc['torque_std/max_abs_diff']:.3e}"
+        )
+        lines.append(
+            f"    gear probs max abs diff {acc['gear_probs/max_abs_diff']:.3e}; "
+            f"gear command disagreements {acc['gear_cmd/disagreements']} "
+            f"({acc['gear_cmd/disagreements_clear']} where the top two probabilities differ "
+            "by > 1e-4)"
+        )
+    return lines
+
+
+def check_and_report(rep: CExportReport, policy: Path, states: int) -> list[str]:
+    """Build the exported source with the strict flags and compare it with onnxruntime."""
+    from controller.c_runtime import BuildError, CompilerMissing, compare_with_onnxruntime
+
+    if states <= 0:
+        return report_lines(rep, None)
+    try:
+        acc = compare_with_onnxruntime(policy, rep.source.parent, states=states)
+    except CompilerMissing as exc:
+        return [*report_lines(rep, None), f"  not built: {exc}"]
+    except BuildError as exc:
+        raise CExportError(str(exc)) from exc
+    return report_lines(rep, acc)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ecoshift export --c DIR --policy P.onnx [--int8]``."""
+    args = build_parser().parse_args(argv)
+    try:
+        rep = export_c(args.policy, args.c, int8=args.int8)
+        lines = check_and_report(rep, args.policy, args.check_states)
+    except CExportError as exc:
+        print(f"ecoshift export: error: {exc}", file=sys.stderr)
+        return 2
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
