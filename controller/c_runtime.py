@@ -408,3 +408,32 @@ def compare_with_onnxruntime(
             seed=seed,
         )
     return compare_actions(onnxruntime_actions(policy, obs, mask), c_actions(lib, obs, mask))
+
+
+RUNTIMES = ("onnxruntime", "c", "c-int8")
+"""What ``--runtime`` takes: onnxruntime, the generated float32 C, or the int8 C."""
+
+
+def open_policy(
+    path: str | Path,
+    runtime: str = "onnxruntime",
+    explore: bool = False,
+    seed: int = 0,
+    library: str | Path | None = None,
+    source_dir: str | Path | None = None,
+) -> OnnxPolicy:
+    """The policy file on the chosen runtime (the same checks either way)."""
+    if runtime == "onnxruntime":
+        if library is not None or source_dir is not None:
+            raise PolicyError("--c-lib/--c-source need --runtime c (or c-int8)")
+        return OnnxPolicy(path, explore=explore, seed=seed)
+    if runtime not in RUNTIMES:
+        raise PolicyError(f"unknown runtime {runtime!r}; use one of {', '.join(RUNTIMES)}")
+    return CPolicy(
+        path,
+        explore=explore,
+        seed=seed,
+        library=library,
+        source_dir=source_dir,
+        int8=runtime == "c-int8",
+    )

@@ -174,8 +174,15 @@ class ControlPipeline:
         self._last.update({"rpm": 600.0, "grade": 0.0, "fric": 0.0})
 
     @staticmethod
-    def for_policy_file(path, explore: bool = False, seed: int = 0, **kw) -> ControlPipeline:
-        return ControlPipeline(OnnxPolicy(path, explore=explore, seed=seed), **kw)
+    def for_policy_file(
+        path, explore: bool = False, seed: int = 0, runtime: str = "onnxruntime", **kw
+    ) -> ControlPipeline:
+        """The pipeline for a policy file; ``runtime`` "c"/"c-int8" runs the generated C."""
+        if runtime == "onnxruntime":
+            return ControlPipeline(OnnxPolicy(path, explore=explore, seed=seed), **kw)
+        from controller.c_runtime import open_policy
+
+        return ControlPipeline(open_policy(path, runtime, explore=explore, seed=seed), **kw)
 
     def observe(self, r: Readings) -> tuple[np.ndarray, np.ndarray, VehicleSignals]:
         """The policy's inputs from the readings (last good value where one is missing)."""

@@ -32,7 +32,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "training.offline:iterate_main",
         "rounds of collect, train from logs, export",
     ),
-    "export": ("training.export:main", "write a policy file (ONNX + manifest) from a checkpoint"),
+    "export": (
+        "training.export:main",
+        "policy file (ONNX + manifest) from a checkpoint; --c DIR: the actor as C99",
+    ),
     "report": ("training.report:main", "Table 2 report: baseline, DP, RL A, RL B (Markdown + PNG)"),
     "decode": (
         "canlog.cli:decode_main",
@@ -85,6 +88,12 @@ def main(argv: list[str] | None = None) -> int:
         target_override = "training.report:main"
     if name == "train" and any(a == "--from-logs" or a.startswith("--from-logs=") for a in rest):
         target_override = "training.offline:main"  # offline training from CAN logs
+    if (
+        name == "export"
+        and any(a == "--c" or a.startswith("--c=") for a in rest)
+        and not any(a == "--checkpoint" or a.startswith("--checkpoint=") for a in rest)
+    ):
+        target_override = "controller.c_export:main"  # C from a policy file: no torch needed
     if name not in COMMANDS:
         print(f"ecoshift: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2

@@ -68,6 +68,7 @@ def run_closed_loop(
     explore: bool = False,
     seed: int = 0,
     timeout_s: float = 1800.0,
+    runtime: str = "onnxruntime",
 ) -> tuple[dict, dict, float]:
     """Run controller + plant processes to the end of ``cycle``; returns (plant, controller
     summaries, wall time). A node that exits with an error stops the other one at once and
@@ -79,6 +80,8 @@ def run_closed_loop(
     )
     if explore:
         ctl_cmd.append("--explore")
+    if runtime != "onnxruntime":
+        ctl_cmd += ["--runtime", runtime]
     plant_cmd = _cli(
         "plant",
         *bus,
@@ -190,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--realtime", action="store_true", help="plant follows the wall clock (HIL)")
     p.add_argument("--log", type=Path, help="log the whole bus (.blf/.asc/.log by suffix)")
     p.add_argument("--json", type=Path, help="write both nodes' summaries and the comparison")
+    p.add_argument(
+        "--runtime",
+        choices=("onnxruntime", "c", "c-int8"),
+        default="onnxruntime",
+        help="what runs the actor in the controller process (docs/deploy.md)",
+    )
     args = p.parse_args(argv)
 
     from controller.bus import open_bus
@@ -214,14 +223,22 @@ def main(argv: list[str] | None = None) -> int:
         interface, channel = "remote", hub.url
         print(f"no vcan0 here: started a CAN hub at {hub.url}")
     print(
-        f"bus {interface}:{channel}; controller policy {policy}; cycle {args.cycle}; "
+        f"bus {interface}:{channel}; controller policy {policy} ({args.runtime}); "
+        f"cycle {args.cycle}; "
         f"{'real time' if args.realtime else 'lockstep'}",
         flush=True,
     )
     try:
         with tempfile.TemporaryDirectory() as tmp:
             plant, ctl, wall = run_closed_loop(
-                interface, channel, policy, args.cycle, Path(tmp), args.realtime, args.log
+                interface,
+                channel,
+                policy,
+                args.cycle,
+                Path(tmp),
+                args.realtime,
+                args.log,
+                runtime=args.runtime,
             )
     except DemoError as exc:
         print(f"ecoshift demo: {exc}", file=sys.stderr)

@@ -60,6 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--json", type=Path, metavar="OUT.json", help="write the metrics here")
     parser.add_argument(
+        "--runtime",
+        choices=("onnxruntime", "c", "c-int8"),
+        default="onnxruntime",
+        help="what runs a policy file's actor: onnxruntime or the generated C (docs/deploy.md)",
+    )
+    parser.add_argument(
         "--grade", type=Path, metavar="CSV", help="road grade profile (position_m,grade_pct)"
     )
     parser.add_argument(
@@ -102,6 +108,7 @@ def evaluate(
     *,
     grade: GradeProfile | None = None,
     dp_shift_cost_g: float = 0.5,
+    runtime: str = "onnxruntime",
 ) -> list[RunResult]:
     """Run ``controller`` over each cycle; cycles and a policy file are loaded (and validated)
     first, so a bad one fails before any run."""
@@ -115,7 +122,7 @@ def evaluate(
         policy_file = check_policy(controller)
         if policy_file is not None:
             for cyc in loaded:
-                results.append(run_policy_file(str(policy_file), cyc))
+                results.append(run_policy_file(str(policy_file), cyc, runtime=runtime))
             return results
     policy = make_policy(controller, params)
     for cyc in loaded:
@@ -139,7 +146,7 @@ def check_policy(controller: str) -> Path | None:
         raise PolicyError(str(exc)) from exc
 
 
-def run_policy_file(path: str, cycle: Cycle) -> RunResult:
+def run_policy_file(path: str, cycle: Cycle, runtime: str = "onnxruntime") -> RunResult:
     """A policy file through the controller's own chain (policy → actuation → supervisor), as
     the CAN controller runs it (``plant_sim.pipeline_eval``); refused files raise PolicyError."""
     from controller.pipeline import ControlPipeline
@@ -148,7 +155,7 @@ def run_policy_file(path: str, cycle: Cycle) -> RunResult:
 
     start = time.perf_counter()
     try:
-        pipeline = ControlPipeline.for_policy_file(path)
+        pipeline = ControlPipeline.for_policy_file(path, runtime=runtime)
     except FileRefused as exc:
         raise PolicyError(str(exc)) from exc
     run = run_pipeline(pipeline, cycle)
@@ -229,7 +236,12 @@ def main(argv: list[str] | None = None) -> int:
         grade = load_grade_profile(args.grade) if args.grade else None
         cycles = _cycle_list(args.cycle)
         results = evaluate(
-            args.controller, cycles, params, grade=grade, dp_shift_cost_g=args.dp_shift_cost
+            args.controller,
+            cycles,
+            params,
+            grade=grade,
+            dp_shift_cost_g=args.dp_shift_cost,
+            runtime=args.runtime,
         )
         baseline = None
         if args.controller != "baseline":  # the % column: the baseline on the same cycles

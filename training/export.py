@@ -647,6 +647,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--parity-states", type=int, default=10_000, help="random states for the parity check"
     )
+    p.add_argument(
+        "--c",
+        type=Path,
+        metavar="DIR",
+        help="also write the actor of the new policy file as C99 (ecoshift_policy.c/.h; int8 "
+        "weights with --int8); `ecoshift export --c DIR --policy P.onnx` does it without torch",
+    )
     return p
 
 
@@ -739,6 +746,15 @@ def main(argv: list[str] | None = None) -> int:
         q = report.int8
         print(f"wrote {q.path} ({q.size_bytes} bytes, sha256 {q.sha256}) and {q.manifest_path}")
         _print_accuracy("int8 vs float32 ONNX", q.accuracy_vs_float)
+    if args.c is not None:
+        from controller.c_export import CExportError, check_and_report, export_c
+
+        try:
+            crep = export_c(report.path, args.c, int8=args.int8)
+            print("\n".join(check_and_report(crep, report.path, args.parity_states)))
+        except CExportError as exc:
+            print(f"ecoshift export: error: {exc}", file=sys.stderr)
+            return 2
     return 0
 
 
