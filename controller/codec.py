@@ -214,8 +214,10 @@ def _bounds(s: SignalLayout) -> tuple[float, float]:
 def _gen_encoder(m: MessageLayout) -> str:
     """Source of ``encode(values) -> bytes`` (values in signal order).
 
-    The fast path is one range check over all (numeric) values and one packed integer. Anything
-    else (``None`` = not available, a value-table name, an out-of-range value, NaN, inf) falls
+    The fast path is one range check over all (numeric) values and one packed integer; in a
+    J1939 message a ``None`` (not available: all ones) is packed there too, since the
+    controller's frames always carry some (TSC1's speed limit while in torque control). Anything
+    else (a value-table name, an out-of-range value, NaN, inf, ``None`` outside J1939) falls
     to ``encode_checked``, which handles or refuses it naming the signal. NaN fails every
     comparison and inf fails one, so neither can reach the packing.
     """
@@ -226,8 +228,12 @@ def _gen_encoder(m: MessageLayout) -> str:
     le_terms, be_terms = [str(m.unused_ones)], []
     for i, s in enumerate(m.signals):
         lo, hi = _bounds(s)
-        conds.append(f"{_fmt(lo)} <= x{i} <= {_fmt(hi)}")
         raw = _raw_expr(s, f"x{i}")
+        if m.j1939:
+            conds.append(f"(x{i} is None or {_fmt(lo)} <= x{i} <= {_fmt(hi)})")
+            raw = f"({s.not_available_raw} if x{i} is None else {raw})"
+        else:
+            conds.append(f"{_fmt(lo)} <= x{i} <= {_fmt(hi)}")
         term = f"({raw} << {s.shift})" if s.shift else raw
         (le_terms if s.little_endian else be_terms).append(term)
     pack = _pack_expr(m, le_terms, be_terms)
