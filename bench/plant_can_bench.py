@@ -14,7 +14,11 @@ Runs, in one session, on one ``ecoshift hub`` process (python-can-remote on 127.
 * **plant + echo controller**: a minimal controller process
   (``plant_sim.scripted_controller --script echo``) answers every trigger with TSC1 / TC1 /
   EcoStatus, so the plant waits for every period's EcoStatus as in the closed loop; the plant
-  still runs its baseline (the echo never overrides), so the metrics must equal the anchor's.
+  still runs its baseline (the echo never overrides), so the metrics must equal the anchor's;
+* **plant + real controller**: ``ecoshift controller --policy baseline`` (or ``--policy P.onnx
+  --runtime c|onnxruntime``), the HIL regression set-up. Target (issue 13): >= 50x real time.
+  ``--profile`` runs that controller under cProfile and prints where its time per control
+  period goes: bus receive (websocket), decode, readings, policy, supervisor, encode, send.
 
 The real-time factor is simulated time over the node's loop wall time (start-up and imports
 excluded), as the node reports it in its JSON. The ratio against the anchor shows what the bus
@@ -70,11 +74,68 @@ def run_plant(url: str, cycle: str, out: Path, *extra: str) -> dict:
     return json.loads(out.read_text())
 
 
+PROFILE_GROUPS = (
+    ("bus receive (python-can-remote websocket)", "controller/bus.py", "recv"),
+    ("bus send", "controller/bus.py", "send"),
+    ("decode (BusInputs.ingest)", "controller/run.py", "ingest"),
+    ("readings (BusInputs.readings)", "controller/run.py", "readings"),
+    ("pipeline: observation", "controller/pipeline.py", "observe"),
+    ("pipeline: policy + actuation split", "controller/pipeline.py", "propose"),
+    ("pipeline: supervisor", "controller/supervisor.py", "step"),
+    ("encode (CommandEncoder)", "controller/run.py", "_commands"),
+    ("control cycle total (run_cycle)", "controller/run.py", "run_cycle"),
+    ("controller loop total", "controller/run.py", "loop"),
+)
+
+
+def profile_summary(prof_path: Path, periods: int) -> str:
+    """Cumulative time per group, per control period, from the controller's cProfile dump."""
+    import pstats
+
+    st = pstats.Stats(str(prof_path)).stats  # {(file, line, func): (cc, nc, tt, ct, callers)}
+    lines = [f"controller profile (cProfile, {periods} periods; its overhead inflates all rows):"]
+    for label, file_end, func in PROFILE_GROUPS:
+        ct = sum(v[3] for (f, _ln, fn), v in st.items() if f.endswith(file_end) and fn == func)
+        lines.append(f"  {label:<44} {ct / max(periods, 1) * 1e6:9.1f} us/period")
+    return "\n".join(lines)
+
+
+def run_real(url: str, args, tmp: Path) -> tuple[dict, str]:
+    """Plant + the real controller process in lockstep; returns (plant JSON, profile text)."""
+    prof = tmp / "controller.prof"
+    pre = [sys.executable, "-m", "cProfile", "-o", str(prof)] if args.profile else [sys.executable]
+    cmd = [*pre, "-m", "ecoshift.cli", "controller", "-i", "remote", "-c", url,
+           "--policy", args.policy, "--idle-exit", "2"]  # fmt: skip
+    if args.policy != "baseline":
+        cmd += ["--runtime", args.runtime]
+    ctl = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           env=_env())  # fmt: skip
+    try:
+        doc = run_plant(url, args.cycle, tmp / "real.json", "--wait-for-controller", "60")
+        out, err = ctl.communicate(timeout=120)
+    finally:
+        if ctl.poll() is None:
+            ctl.kill()
+    if ctl.returncode != 0:
+        raise SystemExit(f"controller failed ({ctl.returncode}):\n{out}\n{err}")
+    text = profile_summary(prof, doc["bus"]["periods"]) if args.profile else ""
+    return doc, text
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--cycle", default="ftp_hudds")
     p.add_argument("--log", metavar="SUFFIX", help="also log every frame, e.g. blf or asc")
     p.add_argument("--json", type=Path, help="write the figures here")
+    p.add_argument(
+        "--policy", default="baseline", help="real controller's policy (default: baseline)"
+    )
+    p.add_argument(
+        "--runtime", default="onnxruntime", choices=("onnxruntime", "c", "c-int8"),
+        help="real controller's actor runtime for a policy file",
+    )  # fmt: skip
+    p.add_argument("--profile", action="store_true", help="profile the real controller (cProfile)")
+    p.add_argument("--no-real", action="store_true", help="skip the real-controller run")
     args = p.parse_args(argv)
 
     t = time.perf_counter()
@@ -100,14 +161,15 @@ def main(argv: list[str] | None = None) -> int:
             url, args.cycle, tmp / "echo.json", "--wait-for-controller", "30", *extra
         )
         echo.communicate(timeout=60)
+        real = None if args.no_real else run_real(url, args, tmp)
     finally:
         hub.terminate()
         hub.wait(10)
 
-    for label, doc in (
-        ("plant alone (own baseline)", alone),
-        ("plant + echo controller", with_echo),
-    ):
+    runs = [("plant alone (own baseline)", alone), ("plant + echo controller", with_echo)]
+    if real is not None:
+        runs.append((f"plant + controller ({Path(args.policy).stem}, {args.runtime})", real[0]))
+    for label, doc in runs:
         bus = doc["bus"]
         (entry,) = doc["cycles"].values()
         rows.append((label, bus["sim_time_s"], bus["wall_time_s"], entry))
@@ -133,6 +195,14 @@ def main(argv: list[str] | None = None) -> int:
         <= 1e-9 * anchor.metrics.mpg
     )
     print(f"echo run metrics equal the anchor's: {same}")
+    if real is not None:
+        rtf_real = real[0]["bus"]["real_time_factor"]
+        print(
+            f"target: plant + real controller >= {TARGET_RTF:.0f}x real time: {rtf_real:.1f}x "
+            f"{'PASS' if rtf_real >= TARGET_RTF else 'FAIL'}"
+        )
+        if real[1]:
+            print(real[1])
     if args.json:
         args.json.write_text(
             json.dumps(

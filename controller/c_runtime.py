@@ -293,7 +293,10 @@ class CPolicy(OnnxPolicy):
             gear = 0
             log_gear = nan
         else:
-            mean, std, torque_nm = d.torque_mean, d.torque_std, c.torque.value
+            # N m in double from the float32 mean, as OnnxPolicy does (the C's own float32
+            # product differs by one float32 rounding, ~1e-7 relative)
+            mean, std = d.torque_mean, d.torque_std
+            torque_nm = mean * self.torque_scale_nm
             probs = d.gear_probs[:]
             gear = c.gear.value
             log_gear = math.log(max(probs[gear + 1], 1e-30))
