@@ -440,3 +440,35 @@ def open_policy(
         source_dir=source_dir,
         int8=runtime == "c-int8",
     )
+
+
+def add_runtime_arguments(p) -> None:
+    """``--runtime``, ``--c-lib``, ``--c-source`` of ``ecoshift controller``."""
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default="onnxruntime",
+        help="what runs the actor: onnxruntime, or the generated C through ctypes (docs/deploy.md)",
+    )
+    p.add_argument(
+        "--c-lib", type=Path, help="prebuilt C policy library (.so) for --runtime c; SHA-checked"
+    )
+    p.add_argument(
+        "--c-source", type=Path, help="directory written by `ecoshift export --c` to build from"
+    )
+
+
+def policy_from_args(path: Path, args) -> OnnxPolicy:
+    """The policy for the controller's ``--runtime/--c-lib/--c-source/--explore/--seed``."""
+    runtime = args.runtime
+    if runtime == "onnxruntime" and (args.c_lib or args.c_source):
+        runtime = "c"  # a library or source given: it is the C that is meant
+    return open_policy(
+        path, runtime, args.explore, args.seed, library=args.c_lib, source_dir=args.c_source
+    )
+
+
+def runtime_label(policy) -> str:
+    """ "onnxruntime", "C <library>" or "python" (the baseline), for the start-up line."""
+    runtime = getattr(policy, "runtime", "python")
+    return f"C {policy.library}" if runtime == "c" else runtime

@@ -36,9 +36,10 @@ import numpy as np
 from controller import j1939
 from controller import supervisor as sv
 from controller.bus import BusError, add_bus_arguments, open_bus
+from controller.c_runtime import add_runtime_arguments, policy_from_args, runtime_label
 from controller.codec import Codec
 from controller.pipeline import BaselinePolicy, ControlPipeline, Readings, paper_limits
-from controller.policy import OnnxPolicy, PolicyError, resolve_policy_path
+from controller.policy import PolicyError, resolve_policy_path
 from controller.tp import BamReassembler
 
 TRIGGER = "CCVS1"
@@ -467,20 +468,7 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
     if args.policy == "baseline":
         return ControlPipeline(BaselinePolicy(), limits=limits), 0, None
     try:
-        path = resolve_policy_path(args.policy)
-        if args.runtime == "onnxruntime" and not (args.c_lib or args.c_source):
-            pol = OnnxPolicy(path, explore=args.explore, seed=args.seed)
-        else:
-            from controller.c_runtime import open_policy
-
-            pol = open_policy(
-                path,
-                args.runtime,
-                explore=args.explore,
-                seed=args.seed,
-                library=args.c_lib,
-                source_dir=args.c_source,
-            )
+        pol = policy_from_args(resolve_policy_path(args.policy), args)
     except PolicyError as exc:
         return ControlPipeline(BaselinePolicy(), limits=limits, model_verified=False), 0, str(exc)
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
@@ -498,18 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         "--explore", action="store_true", help="sample torque and gear; send the behaviour frames"
     )
     p.add_argument("--seed", type=int, default=0, help="exploration seed")
-    p.add_argument(
-        "--runtime",
-        choices=("onnxruntime", "c", "c-int8"),
-        default="onnxruntime",
-        help="what runs the actor: onnxruntime, or the generated C through ctypes (docs/deploy.md)",
-    )
-    p.add_argument(
-        "--c-lib", type=Path, help="prebuilt C policy library (.so) for --runtime c; SHA-checked"
-    )
-    p.add_argument(
-        "--c-source", type=Path, help="directory written by `ecoshift export --c` to build from"
-    )
+    add_runtime_arguments(p)
     p.add_argument(
         "--log", type=Path, help="log every frame seen and sent (.blf/.asc/.log/... by suffix)"
     )
@@ -560,11 +537,9 @@ def main(argv: list[str] | None = None) -> int:
         args.bitrate,
         can_filters=None if logger else can_filters(codec),
     )
-    runtime = getattr(pipeline.policy, "runtime", "python")
-    if runtime == "c":
-        runtime = f"C {pipeline.policy.library}"
     print(
-        f"controller: {label} on {port.config.describe()}, period {period} s, runtime {runtime}",
+        f"controller: {label} on {port.config.describe()}, period {period} s, "
+        f"runtime {runtime_label(pipeline.policy)}",
         flush=True,
     )
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
