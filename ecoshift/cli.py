@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         and any(a == "--c" or a.startswith("--c=") for a in rest)
         and not any(a == "--checkpoint" or a.startswith("--checkpoint=") for a in rest)
     ):
-        target_override = "controller.c_export:main"  # C from a policy file: no torch needed
+        target_override = "controller.c_export_cli:main"  # C from a policy file: no torch needed
     if name not in COMMANDS:
         print(f"ecoshift: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2

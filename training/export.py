@@ -747,7 +747,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {q.path} ({q.size_bytes} bytes, sha256 {q.sha256}) and {q.manifest_path}")
         _print_accuracy("int8 vs float32 ONNX", q.accuracy_vs_float)
     if args.c is not None:
-        from controller.c_export import CExportError, check_and_report, export_c
+        from controller.c_export import CExportError, export_c
+        from controller.c_export_cli import check_and_report
 
         try:
             crep = export_c(report.path, args.c, int8=args.int8)
