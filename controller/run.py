@@ -36,9 +36,10 @@ import numpy as np
 from controller import j1939
 from controller import supervisor as sv
 from controller.bus import BusError, add_bus_arguments, open_bus
+from controller.c_runtime import add_runtime_arguments, policy_from_args, runtime_label
 from controller.codec import Codec
 from controller.pipeline import BaselinePolicy, ControlPipeline, Readings, paper_limits
-from controller.policy import OnnxPolicy, PolicyError, resolve_policy_path
+from controller.policy import PolicyError, resolve_policy_path
 from controller.tp import BamReassembler
 
 TRIGGER = "CCVS1"
@@ -467,7 +468,7 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
     if args.policy == "baseline":
         return ControlPipeline(BaselinePolicy(), limits=limits), 0, None
     try:
-        pol = OnnxPolicy(resolve_policy_path(args.policy), explore=args.explore, seed=args.seed)
+        pol = policy_from_args(resolve_policy_path(args.policy), args)
     except PolicyError as exc:
         return ControlPipeline(BaselinePolicy(), limits=limits, model_verified=False), 0, str(exc)
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
@@ -485,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
         "--explore", action="store_true", help="sample torque and gear; send the behaviour frames"
     )
     p.add_argument("--seed", type=int, default=0, help="exploration seed")
+    add_runtime_arguments(p)
     p.add_argument(
         "--log", type=Path, help="log every frame seen and sent (.blf/.asc/.log/... by suffix)"
     )
@@ -536,7 +538,8 @@ def main(argv: list[str] | None = None) -> int:
         can_filters=None if logger else can_filters(codec),
     )
     print(
-        f"controller: {label} on {port.config.describe()}, period {period} s",
+        f"controller: {label} on {port.config.describe()}, period {period} s, "
+        f"runtime {runtime_label(pipeline.policy)}",
         flush=True,
     )
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
@@ -571,6 +574,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         summary = ctl.summary()
         summary["exit_code"] = rc
+        summary["runtime"] = getattr(pipeline.policy, "runtime", "python")
         if refused:
             summary["controller"] = label  # never "baseline": nothing drove
             summary["policy_refused"] = refused
