@@ -142,6 +142,19 @@ def decode_parser() -> argparse.ArgumentParser:
         help="exit 1 if any bad record, unknown ID or wrong-length frame was seen",
     )
     p.add_argument("-q", "--quiet", action="store_true", help="do not print the summary")
+    g = p.add_argument_group("Ray (pip install -e '.[scale]'; docs/scale.md)")
+    g.add_argument(
+        "--ray",
+        action="store_true",
+        help="one Ray task per file (LOG may be a directory); -o DIR gets the dataset "
+        "DIR/<Message>/file=<log>/part-0.parquet (canlog.ray_decode)",
+    )
+    g.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster to join; default: $RAY_ADDRESS, else an embedded Ray on 127.0.0.1",
+    )
+    g.add_argument("--num-cpus", type=int, default=None, metavar="N", help="embedded Ray's CPUs")
     return p
 
 
@@ -153,6 +166,10 @@ def decode_main(argv: list[str] | None = None) -> int:
     messages = (
         tuple(m.strip() for m in args.messages.split(",") if m.strip()) if args.messages else None
     )
+    if args.ray:
+        from canlog import ray_decode
+
+        return ray_decode.main(args, _options(args, messages))
     try:
         dbc = args.dbc or layout.default_dbc_path()
         out_sinks = []

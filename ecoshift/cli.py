@@ -24,6 +24,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "controller": ("controller.run:main", "controller process: ONNX policy + safety supervisor"),
     "evaluate": ("plant_sim.evaluate:main", "evaluate controllers in process on drive cycles"),
     "train": ("training.train:main", "train MPO + Retrace in the simulator, or --from-logs LOG..."),
+    "sweep": (
+        "ecoshift.scale.sweep:main",
+        "many train runs as Ray tasks (grid/list, resumable); results table + Pareto figure",
+    ),
     "collect": (
         "training.collect:main",
         "drive plant + exploring controller on the bus; keep logs",
@@ -44,7 +48,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "bus-demo": ("controller.frames_demo:main", "two processes exchange and decode J1939 frames"),
 }
 
-_OPTIONAL = {"torch": "pip install 'ecoshift[train]'  (CPU: pip install torch==2.13.0)"}
+_OPTIONAL = {
+    "torch": "pip install 'ecoshift[train]'  (CPU: pip install torch==2.13.0)",
+    "ray": "pip install 'ecoshift[scale]'  (pins ray)",
+}
 
 
 def _usage() -> str:

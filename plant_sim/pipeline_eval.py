@@ -18,6 +18,8 @@ from controller import supervisor as sv
 from controller.pipeline import ControlPipeline, Readings
 from plant_sim.cycles import Cycle, load_cycle
 from plant_sim.metrics import RunMetrics
+from plant_sim.params import PlantParams
+from plant_sim.road import GradeProfile
 from plant_sim.schedule import EC1_PERIOD_S, EEC3_PERIOD_S, Schedule
 from plant_sim.vehicle import ActuatorCommand, GearRequest, PlantOutputs, SingleVehiclePlant
 
@@ -170,14 +172,20 @@ def run_pipeline(
     cycle: str | Cycle,
     seed: int | None = None,
     through_codec: bool = True,
+    *,
+    params: PlantParams | None = None,
+    grade: GradeProfile | None = None,
 ) -> PipelineRun:
     """Drive one cycle with the pipeline in control; returns metrics, mode counts and a trace.
+
+    ``params`` / ``grade``: the plant's parameters (e.g. another mass) and road; the pipeline
+    keeps the nominal spec it was built with, as a controller on a real truck does.
 
     ``through_codec`` (default) passes every value through the frames as on the bus
     (:class:`CodecLink`); ``False`` hands the controller the plant's exact values.
     """
     cyc = load_cycle(cycle) if isinstance(cycle, str) else cycle
-    plant = SingleVehiclePlant(cyc, seed=seed)
+    plant = SingleVehiclePlant(cyc, params, grade=grade, seed=seed)
     out = plant.reset()
     link = CodecLink() if through_codec else None
     n_cycle = 0

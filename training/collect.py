@@ -104,6 +104,43 @@ def _frame_count(log: Path) -> int:
         return sum(1 for _ in reader)
 
 
+def collect_one(
+    cycle: str,
+    seed: int,
+    out: Path,
+    bus: list[str],
+    policy: str,
+    fmt: str,
+    explore: bool,
+    randomize_lead: bool,
+    max_periods: int | None,
+    timeout_s: float,
+) -> dict:
+    """One (cycle, seed) drive on ``bus``: both nodes to completion; the manifest's run record."""
+    name = Path(cycle).stem if cycle.endswith(".csv") else cycle
+    log = out / f"{name}_s{seed}{fmt}"
+    run = CollectRun(cycle, seed, log, out)
+    ctl_cmd, plant_cmd = run.commands(bus, policy, explore, randomize_lead, max_periods)
+    wall = _run_pair(ctl_cmd, plant_cmd, timeout_s)
+    stem = log.name[: -len("".join(log.suffixes))]
+    plant_json = json.loads((out / f"{stem}.plant.json").read_text())
+    ctl_json = json.loads((out / f"{stem}.controller.json").read_text())
+    metrics = next(iter(plant_json["cycles"].values()))
+    return {
+        "cycle": cycle,
+        "seed": seed,
+        "log": log.name,
+        "log_sha256": _sha256(log),
+        "frames": _frame_count(log),
+        "trace": f"{stem}.trace.npz",
+        "metrics": metrics,
+        "controller_modes": ctl_json.get("modes", {}),
+        "controller_cycles": ctl_json.get("cycles"),
+        "wall_time_s": wall,
+        "commands": {"controller": shlex.join(ctl_cmd), "plant": shlex.join(plant_cmd)},
+    }
+
+
 def collect(
     policy: str,
     cycles: list[str],
@@ -118,8 +155,13 @@ def collect(
     progress: bool = True,
     command: str = "",
     timeout_s: float = 3600.0,
+    runner=None,
 ) -> dict:
-    """Run every (cycle, seed) and write ``out/manifest.json``; returns the manifest."""
+    """Run every (cycle, seed) and write ``out/manifest.json``; returns the manifest.
+
+    ``runner(jobs, out, settings) -> runs`` replaces the serial loop (``collect --ray`` runs
+    each pair on its own hub as a Ray task, :mod:`ecoshift.scale.collect`); it must return
+    :func:`collect_one`'s records in ``jobs`` order."""
     from tqdm import tqdm
 
     if not fmt.startswith("."):
@@ -128,36 +170,22 @@ def collect(
     out.mkdir(parents=True, exist_ok=True)
     policy_sha = None if policy == "baseline" else _sha256(Path(policy))
     bus = ["-i", interface, "-c", str(channel)]
-    runs = []
     jobs = [(c, s) for c in cycles for s in seeds]
-    bar = tqdm(jobs, desc="collect", unit="run", disable=not progress)
-    for cycle, seed in bar:
-        name = Path(cycle).stem if cycle.endswith(".csv") else cycle
-        log = out / f"{name}_s{seed}{fmt}"
-        run = CollectRun(cycle, seed, log, out)
-        ctl_cmd, plant_cmd = run.commands(bus, policy, explore, randomize_lead, max_periods)
-        bar.set_postfix(cycle=name, seed=seed)
-        wall = _run_pair(ctl_cmd, plant_cmd, timeout_s)
-        stem = log.name[: -len("".join(log.suffixes))]
-        plant_json = json.loads((out / f"{stem}.plant.json").read_text())
-        ctl_json = json.loads((out / f"{stem}.controller.json").read_text())
-        metrics = next(iter(plant_json["cycles"].values()))
-        runs.append(
-            {
-                "cycle": cycle,
-                "seed": seed,
-                "log": log.name,
-                "log_sha256": _sha256(log),
-                "frames": _frame_count(log),
-                "trace": f"{stem}.trace.npz",
-                "metrics": metrics,
-                "controller_modes": ctl_json.get("modes", {}),
-                "controller_cycles": ctl_json.get("cycles"),
-                "wall_time_s": wall,
-                "commands": {"controller": shlex.join(ctl_cmd), "plant": shlex.join(plant_cmd)},
-            }
-        )
-    bar.close()
+    if runner is None:
+        runs = []
+        bar = tqdm(jobs, desc="collect", unit="run", disable=not progress)
+        for cycle, seed in bar:
+            bar.set_postfix(cycle=cycle, seed=seed)
+            runs.append(
+                collect_one(
+                    cycle, seed, out, bus, policy, fmt, explore, randomize_lead, max_periods,
+                    timeout_s,
+                )
+            )  # fmt: skip
+        bar.close()
+    else:
+        settings = (policy, fmt, explore, randomize_lead, max_periods, timeout_s)
+        runs = runner(jobs, out, settings)
     manifest = {
         "format": MANIFEST_FORMAT,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -195,6 +223,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-randomize-lead", action="store_true", help="drive the cycle as is")
     p.add_argument("--max-periods", type=int, help="stop each drive after N control periods")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("Ray (pip install -e '.[scale]'; docs/scale.md)")
+    g.add_argument(
+        "--ray",
+        action="store_true",
+        help="run the (cycle, seed) pairs in parallel as Ray tasks, each on its own hub",
+    )
+    g.add_argument(
+        "--address",
+        default=None,
+        help="Ray cluster to join; default: $RAY_ADDRESS, else an embedded Ray on 127.0.0.1",
+    )
+    g.add_argument("--num-cpus", type=int, default=None, metavar="N", help="embedded Ray's CPUs")
     return p
 
 
@@ -237,7 +277,18 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, RuntimeError, ValueError) as exc:
         print(f"ecoshift collect: error: {exc}", file=sys.stderr)
         return 2
-    interface, channel, hub = open_collect_bus(args.interface, args.channel)
+    runner = None
+    if args.ray:
+        if args.interface or args.channel:
+            print("ecoshift collect: --ray runs every pair on its own hub; -i/-c are for the "
+                  "serial collect", file=sys.stderr)  # fmt: skip
+            return 2
+        from ecoshift.scale.collect import BUS_LABEL, ray_runner
+
+        interface, channel, hub = "remote", BUS_LABEL, None
+        runner = ray_runner(args.address, args.num_cpus, progress=not args.no_progress)
+    else:
+        interface, channel, hub = open_collect_bus(args.interface, args.channel)
     if hub is not None:
         print(f"no vcan0 here: started a CAN hub at {hub.url}", flush=True)
     try:
@@ -254,6 +305,7 @@ def main(argv: list[str] | None = None) -> int:
             max_periods=args.max_periods,
             progress=not args.no_progress,
             command=shlex.join(["ecoshift", "collect", *argv]),
+            runner=runner,
         )
     except (FileNotFoundError, RuntimeError, ValueError) as exc:
         print(f"ecoshift collect: error: {exc}", file=sys.stderr)
