@@ -6,7 +6,7 @@
 
 Every trial (see :mod:`ecoshift.scale.sweep_config`) is one ``ecoshift train`` process in its
 own run directory ``OUT/trials/<name>/`` (checkpoints, curves, ``train.log``; its console
-output in ``sweep_trial.log``), run by a Ray task that holds ``--cpus-per-trial`` CPUs and
+output in ``OUT/trials/<name>.log``), run by a Ray task that holds ``--cpus-per-trial`` CPUs and
 gives train as many ``--threads``. The trainer is used as a black box through its command
 line, so a sweep trains exactly what ``ecoshift train`` with the same flags trains.
 
@@ -38,13 +38,22 @@ FORMAT = "ecoshift.sweep/1"
 TAIL_CHARS = 1500
 
 
-def train_command(trial: Trial, trial_dir: Path, threads: int, resume: bool) -> list[str]:
-    """The ``ecoshift train`` process of one trial."""
+def train_command(trial: Trial, trial_dir: Path, threads: int) -> list[str]:
+    """The ``ecoshift train`` process of one trial: ``--resume`` when it has a ``last.pt``,
+    ``--overwrite`` when an earlier attempt left files but no checkpoint (train refuses a
+    fresh run in a non-empty directory; the files are the trial's own)."""
     cmd = [sys.executable, "-m", "ecoshift.cli", "train", *trial.train_argv()]
     cmd += ["--out", str(trial_dir), "--threads", str(threads), "--no-progress"]
-    if resume:
+    if (trial_dir / "last.pt").is_file():
         cmd.append("--resume")
+    elif trial_dir.is_dir() and any(trial_dir.iterdir()):
+        cmd.append("--overwrite")
     return cmd
+
+
+def trial_log(trial_dir: Path) -> Path:
+    """The trial's console output, beside its run directory (train wants the directory its own)."""
+    return trial_dir.with_name(trial_dir.name + ".log")
 
 
 def run_trial(trial: Trial, trial_dir: str, threads: int, retries: int, timeout_s: float) -> dict:
@@ -54,13 +63,12 @@ def run_trial(trial: Trial, trial_dir: str, threads: int, retries: int, timeout_
     attempts, wall time) is the return value, so one bad trial cannot take the sweep down.
     """
     out = Path(trial_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    log = out / "sweep_trial.log"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log = trial_log(out)
     start = time.perf_counter()
     result: dict[str, Any] = {"status": "failed", "attempts": 0}
     for attempt in range(1, retries + 2):
-        resume = (out / "last.pt").is_file()
-        cmd = train_command(trial, out, threads, resume)
+        cmd = train_command(trial, out, threads)
         result["attempts"] = attempt
         result["command"] = shlex.join(cmd)
         with open(log, "a", encoding="utf-8") as fh:
@@ -273,5 +281,5 @@ def main(argv: list[str] | None = None) -> int:
     for name, r in results.items():
         if r["status"] != "ok":
             print(f"  failed: {name} ({r.get('attempts', 0)} attempts), see "
-                  f"{args.out / 'trials' / name / 'sweep_trial.log'}")  # fmt: skip
+                  f"{trial_log(args.out / 'trials' / name)}")  # fmt: skip
     return 0 if ok == len(trials) else 1

@@ -222,11 +222,11 @@ def test_sweep_resume_reruns_only_unfinished_trials(sweep_run):
 
     _, out, cfg = sweep_run
     rows = _results(out)
-    logs = {n: (out / "trials" / n / "sweep_trial.log").read_text() for n in rows}
+    logs = {n: (out / "trials" / f"{n}.log").read_text() for n in rows}
     assert main(["--config", str(cfg), "--out", str(out)]) == 2  # never overwrites a sweep
     assert main(["--out", str(out), "--resume", "--retries", "0", "--no-progress"]) == 1
     for name, r in rows.items():
-        now = (out / "trials" / name / "sweep_trial.log").read_text()
+        now = (out / "trials" / f"{name}.log").read_text()
         if r["status"] == "ok":
             assert now == logs[name]  # finished: not run again
         else:
