@@ -180,11 +180,82 @@ def _actor_and_file(tmp: Path, policy: str | None):
     return actor, OnnxPolicy(path)
 
 
+# ----------------------------------------------------------------- authentication (SecOC)
+def bench_authentication(periods, rounds: int = 3) -> dict[str, tuple[float, float]]:
+    """What ``--key`` adds to a control cycle: the cycle's frames (TSC1, XBR, TC1, EcoStatus)
+    encoded and sent on a python-can virtual bus through the controller's own
+    ``Controller._send``, without and with the Authenticator (AES-CMAC over the group + one
+    EcoAuth frame more on the bus). Interleaved per cycle so load hits both alike."""
+    import can
+
+    from controller import supervisor as sv
+    from controller.bus import BusConfig, CanPort
+    from controller.pipeline import BaselinePolicy, ControlPipeline
+    from controller.run import CommandEncoder, Controller
+    from controller.secoc import Authenticator
+
+    codec = Codec.load()
+    channel = f"auth-bench-{time.time()}"
+    bus = can.Bus(interface="virtual", channel=channel)
+    sink = can.Bus(interface="virtual", channel=channel)
+    port = CanPort(bus, BusConfig("virtual", channel, None, {}))
+    ctl = Controller(port, ControlPipeline(BaselinePolicy()), codec, policy_id=0)
+    ids = {n: codec[n].frame_id for n in ("TSC1", "XBR", "TC1", "EcoAuth")}
+    auth = Authenticator(bytes(range(16)), ids)
+    enc = CommandEncoder(codec, 0)
+    cmd = sv.handback_command(sv.Mode.ACTIVE)
+    clock = time.perf_counter_ns
+    plain, keyed, secure_only = [], [], []
+    for _ in range(rounds):
+        for _frames in periods:
+            frames = [enc.tsc1(cmd), enc.xbr(cmd), enc.tc1(cmd), enc.status(cmd, True)]
+            ctl.auth = None
+            t0 = clock()
+            ctl._send(frames)
+            plain.append(clock() - t0)
+            ctl.auth = auth
+            t0 = clock()
+            ctl._send(frames)
+            keyed.append(clock() - t0)
+            t0 = clock()
+            auth.secure(frames)
+            secure_only.append(clock() - t0)
+            while sink.recv(0) is not None:
+                pass
+    bus.shutdown()
+    sink.shutdown()
+    return {
+        "send, no key": _percentiles(plain),
+        "send, with key": _percentiles(keyed),
+        "Authenticator.secure alone": _percentiles(secure_only),
+    }
+
+
+def report_authentication(periods, hot_path_p50_us: float | None = None) -> None:
+    res = bench_authentication(periods)
+    (p50, p99), (k50, k99) = res["send, no key"], res["send, with key"]
+    print()
+    print("authentication (--key): a cycle's commands sent through Controller._send")
+    print(f"{'path':<34} {'p50 us':>8} {'p99 us':>8}")
+    for name, (a, b) in res.items():
+        print(f"{name:<34} {a:8.1f} {b:8.1f}")
+    extra = k50 - p50
+    anchor = f" ({extra / hot_path_p50_us:.2f}x the hot path p50)" if hot_path_p50_us else ""
+    print(f"added per cycle: p50 {extra:.1f} us, p99 {k99 - p99:.1f} us{anchor}")
+    print(f"target p50 <= 20 us: {'met' if extra <= 20 else 'MISSED'}")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--policy", help="policy file (default: export a fresh 3x256 actor)")
     p.add_argument("--cycles", type=int, default=5000)
+    p.add_argument(
+        "--auth-only", action="store_true", help="only the authentication section (no torch)"
+    )
     args = p.parse_args()
+    if args.auth_only:
+        report_authentication(recorded_frames(args.cycles))
+        return
     import torch
 
     torch.set_num_threads(1)
@@ -216,6 +287,7 @@ def main() -> None:
         f"targets p50 <= 30 us: {'met' if o50 <= 30 else 'MISSED'}; "
         f"p99 <= 100 us: {'met' if o99 <= 100 else 'MISSED'}"
     )
+    report_authentication(periods, o50)
 
 
 if __name__ == "__main__":

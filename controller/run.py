@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
 import time
 from pathlib import Path
@@ -37,6 +38,7 @@ from controller import j1939
 from controller import supervisor as sv
 from controller.bus import BusError, add_bus_arguments, open_bus
 from controller.codec import Codec
+from controller.command_encoder import GEAR_NAMES, CommandEncoder  # noqa: F401 (re-export)
 from controller.pipeline import BaselinePolicy, ControlPipeline, Readings, paper_limits
 from controller.policy import OnnxPolicy, PolicyError, resolve_policy_path
 from controller.tp import BamReassembler
@@ -56,12 +58,6 @@ PLANT_MESSAGES = (
     "EcoSwitches",
 )
 LATENCY_BINS_US = (50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
-GEAR_NAMES = {
-    sv.GearRequest.UPSHIFT_1: "Upshift1",
-    sv.GearRequest.DOWNSHIFT_1: "Downshift1",
-    sv.GearRequest.HOLD: "HoldCurrentGear",
-    sv.GearRequest.TAKE_NO_ACTION: "TakeNoAction",
-}
 _STATUS = {
     j1939.Status.VALID: sv.SignalStatus.VALID,
     j1939.Status.NOT_AVAILABLE: sv.SignalStatus.NOT_AVAILABLE,
@@ -181,96 +177,6 @@ class BusInputs:
         )
 
 
-class CommandEncoder:
-    """Supervisor commands → TSC1 / XBR / TC1 / EcoStatus / behaviour frames (with counters)."""
-
-    def __init__(self, codec: Codec, policy_id: int):
-        self.codec = codec
-        self.policy_id = policy_id & 0xFFFFFFFF
-        self.tsc1_counter = 0
-        self.xbr_counter = 0
-        self.heartbeat = 0
-        self.step = 0
-
-    def tsc1(self, cmd: sv.Command) -> tuple[int, bytes]:
-        if (
-            cmd.override_mode is sv.OverrideMode.TORQUE_CONTROL
-            and cmd.engine_torque_pct is not None
-        ):
-            pct = min(max(cmd.engine_torque_pct, -125.0), 125.0)
-            whole = math.floor(pct)
-            values = {
-                "EngOverrideCtrlMode": "TorqueControl",
-                "EngRqedTorque_TorqueLimit": whole,
-                "EngRqedTorqueHighResolution": min(0.875, round((pct - whole) / 0.125) * 0.125),
-            }
-        else:
-            values = {"EngOverrideCtrlMode": "OverrideDisabled"}
-        values.update(
-            EngRqedSpeedCtrlConditions=0,
-            OverrideCtrlModePriority="LowPriority",
-            TSC1TransmissionRate="StandardRate10ms",
-            TSC1ControlPurpose="P32TemporaryPowerTrainControl",
-        )
-        data = self.codec.encode("TSC1", values, counter=self.tsc1_counter)
-        self.tsc1_counter = (self.tsc1_counter + 1) % 8
-        return self.codec["TSC1"].frame_id, data
-
-    def xbr(self, cmd: sv.Command) -> tuple[int, bytes]:
-        active = cmd.brake_accel_mps2 is not None and cmd.brake_accel_mps2 < 0
-        values = {
-            "ExternalAccelerationDemand": max(cmd.brake_accel_mps2, -15.687) if active else 0.0,
-            "XBREBIMode": "NoEnduranceBrakeIntegration",
-            "XBRPriority": "LowPriority",
-            "XBRCtrlMode": "AccelerationControlMaximum" if active else "OverrideDisabled",
-            "XBRUrgency": 100.0 if active else 0.0,
-        }
-        data = self.codec.encode("XBR", values, counter=self.xbr_counter)
-        self.xbr_counter = (self.xbr_counter + 1) % 16
-        return self.codec["XBR"].frame_id, data
-
-    def tc1(self, cmd: sv.Command) -> tuple[int, bytes]:
-        data = self.codec.encode("TC1", {"TransRequestedGear": GEAR_NAMES[cmd.gear_request]})
-        return self.codec["TC1"].frame_id, data
-
-    def status(self, cmd: sv.Command, model_ok: bool) -> tuple[int, bytes]:
-        values = {
-            "EcoMode": int(cmd.mode),
-            "EcoHeartbeatCounter": self.heartbeat,
-            "EcoFaultFlags": int(cmd.causes) & 0xFFFF,
-            "EcoPolicyId": self.policy_id if model_ok else 0,
-            "EcoLastReason": min(cmd.reason_code, 250),
-        }
-        self.heartbeat = (self.heartbeat + 1) % 16
-        return self.codec["EcoStatus"].frame_id, self.codec.encode("EcoStatus", values)
-
-    def behaviour(self, action) -> list[tuple[int, bytes]]:
-        step = self.step
-        self.step = (self.step + 1) % 16
-        clip = np.clip
-        tq = {
-            "BhvTorqueAction": float(clip(action.torque_norm[0], -1.0, 1.0)),
-            "BhvTorqueMean": float(clip(action.torque_mean[0], -1.0, 1.0)),
-            "BhvTorqueStd": float(clip(action.torque_std[0], 0.0, 1.00375)),
-            "BhvStepCounter": step,
-            "BhvLogProb": float(clip(action.log_prob[0], -60.0, 4.255)),
-        }
-        p = clip(action.gear_probs[0], 0.0, 1.0)
-        gr = {
-            "BhvGearAction": int(action.gear_cmd[0]) + 1,
-            "BhvGearStepCounter": step,
-            "BhvGearProbDown": float(p[0]),
-            "BhvGearProbHold": float(p[1]),
-            "BhvGearProbUp": float(p[2]),
-            "BhvPolicyTag": self.policy_id & 0xFF,
-        }
-        c = self.codec
-        return [
-            (c["EcoBhvTorque"].frame_id, c.encode("EcoBhvTorque", tq)),
-            (c["EcoBhvGear"].frame_id, c.encode("EcoBhvGear", gr)),
-        ]
-
-
 class Controller:
     """The process: bus I/O around one :class:`ControlPipeline`."""
 
@@ -304,12 +210,30 @@ class Controller:
         self.last_trigger_wall = None
         self.last_frame_wall = time.monotonic()
         self.handbacks_on_watchdog = 0
+        self.auth = None
+        """A ``controller.secoc.Authenticator``: an EcoAuth after each TSC1/XBR/TC1 group."""
+        self.check_envelope = False
+        """Check every command against ``sv.command_in_envelope`` (HIL benches: the fault matrix,
+        the process fuzz); off by default, it costs a second pass over the inputs per cycle."""
+        self.envelope_checked = 0
+        self.envelope_violations: list[str] = []
+
+    def _check(self, cmd: sv.Command, r: Readings) -> None:
+        if not self.check_envelope:
+            return
+        inputs = self.pipeline.supervisor_inputs(r)
+        self.envelope_checked += 1
+        if not sv.command_in_envelope(cmd, inputs, self.pipeline.limits):
+            bad = sv.envelope_violations(cmd, inputs, self.pipeline.limits)
+            self.envelope_violations.append(f"cycle {self.cycles}: {bad}")
 
     @property
     def now_s(self) -> float:
         return self.cycles * self.period_s
 
     def _send(self, frames) -> None:
+        if self.auth is not None:
+            frames = self.auth.secure(frames)
         for can_id, data in frames:
             msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
             try:
@@ -332,8 +256,10 @@ class Controller:
     def run_cycle(self, t_trigger: float) -> None:
         cpu_start = time.thread_time()
         self.cycles += 1
-        res = self.pipeline.cycle(self.inputs.readings(self.now_s))
+        r = self.inputs.readings(self.now_s)
+        res = self.pipeline.cycle(r)
         self.command = res.command
+        self._check(res.command, r)
         self.modes[res.command.mode.name] = self.modes.get(res.command.mode.name, 0) + 1
         if res.mode_changed or self.cycles <= 3:
             self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")
@@ -347,6 +273,7 @@ class Controller:
         r = self.inputs.readings(self.now_s + wall_since_trigger_s)
         was = self.command.mode
         self.command = self.pipeline.tick(r)
+        self._check(self.command, r)
         if self.command.mode is not was:
             self.handbacks_on_watchdog += 1
             self.transitions.append(
@@ -391,6 +318,12 @@ class Controller:
             },
             "foreign_sa_frames": self.inputs.foreign_sa_frames,
             "watchdog_handbacks": self.handbacks_on_watchdog,
+            "auth": None if self.auth is None else {"groups": self.auth.groups},
+            "envelope": {
+                "checked": self.envelope_checked,
+                "violations": len(self.envelope_violations),
+                "first": self.envelope_violations[:5],
+            },
         }
 
     def loop(
@@ -473,6 +406,10 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
         prog="ecoshift controller", description=__doc__.splitlines()[0].replace("``", "")
@@ -516,10 +453,36 @@ def main(argv: list[str] | None = None) -> int:
         "--tsc1-fold", choices=tuple(j1939.FOLDS), default="da2018", help="TSC1 checksum fold"
     )
     p.add_argument("--no-repeat", action="store_true", help="do not repeat commands between cycles")
+    p.add_argument(
+        "--key",
+        type=Path,
+        metavar="FILE",
+        help="authenticate TSC1/XBR/TC1 with this key file (an EcoAuth after each group)",
+    )
+    p.add_argument(
+        "--check-envelope",
+        action="store_true",
+        help="check every command against the supervisor's envelope and count violations "
+        "(test benches; costs a second pass over the inputs per cycle)",
+    )
     args = p.parse_args(argv)
     if args.idle_exit is not None and not args.idle_exit > 0:
         p.error(f"--idle-exit {args.idle_exit} must be > 0")
     codec = Codec.load(folds={"TSC1": args.tsc1_fold})
+    auth = None
+    if args.key is not None:
+        from controller.secoc import KeyFileError, authenticator_for
+
+        try:
+            auth = authenticator_for(args.key, codec)
+        except KeyFileError as exc:
+            print(f"ecoshift controller: {exc}", file=sys.stderr)
+            return 2
+    else:
+        print(
+            "ecoshift controller: warning: no --key: commands are sent unauthenticated",
+            file=sys.stderr,
+        )
     pipeline, policy_id, refused = build_pipeline(args)
     if refused and not args.passive_on_refusal:
         print(f"ecoshift controller: policy refused: {refused}", file=sys.stderr)
@@ -539,7 +502,12 @@ def main(argv: list[str] | None = None) -> int:
         f"controller: {label} on {port.config.describe()}, period {period} s",
         flush=True,
     )
+    # SIGTERM (a supervisor or test bench stopping us) ends the run like Ctrl-C: hand back,
+    # write the summary. SIGINT may be ignored when started in the background by a shell.
+    signal.signal(signal.SIGTERM, _interrupt)
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
+    ctl.check_envelope = args.check_envelope
+    ctl.auth = auth
     rc = 0
     try:
         rc = ctl.loop(

@@ -40,6 +40,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "plot": ("canlog.cli:plot_main", "plot decoded signals of a CAN log to a PNG"),
     "hub": ("controller.hub:main", "host a virtual CAN bus on 127.0.0.1 (python-can-remote)"),
+    "faultbus": (
+        "plant_sim.faultbus:main",
+        "fault-injecting relay between two buses (drop, delay, reorder, bit flips, outages...)",
+    ),
     "dbc": ("controller.dbc_info:main", "list the DBC's messages with J1939 IDs, rates, timeouts"),
     "bus-demo": ("controller.frames_demo:main", "two processes exchange and decode J1939 frames"),
 }

@@ -164,6 +164,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-periods", type=int, metavar="N", help="stop after N control periods")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--key",
+        type=Path,
+        metavar="FILE",
+        help="apply TSC1/XBR/TC1 only when their EcoAuth verifies with this key (docs/can.md)",
+    )
     return p
 
 
@@ -181,6 +187,20 @@ def _write_outputs(args, result: NodeResult, control_period_s: float) -> list[st
     if args.log:
         written.append(str(args.log))
     return written
+
+
+def _verifier(key_file: Path | None, prog: str):
+    """The command verifier for ``--key``; without one, a warning (commands not authenticated)."""
+    if key_file is None:
+        print(
+            f"{prog}: warning: no --key: TSC1/XBR/TC1 are applied unauthenticated "
+            "(any node on the bus can command the truck)",
+            file=sys.stderr,
+        )
+        return None
+    from controller.secoc import Verifier, load_key
+
+    return Verifier(load_key(key_file))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -202,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         cycle = load_cycle(args.cycle)
         grade = load_grade_profile(args.grade) if args.grade else None
         PlantParams(control_period_s=args.control_period)
+        verifier = _verifier(args.key, prog)
     except (CycleError, GradeProfileError, NodeConfigError, ValueError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
@@ -240,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             grade=grade,
             log_writer=writer,
             progress=not args.no_progress and sys.stderr.isatty(),
+            verifier=verifier,
         )
         result = node.run()
     finally:

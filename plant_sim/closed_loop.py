@@ -9,6 +9,8 @@ in-process baseline on the same cycle. Nothing is trained here.
 Everything the nodes read (cycle, policy file, DBC, log suffix, a bus named by ``-i/-c``) is
 checked before either starts: a bad one is one line and exit code 2. A node that fails ends
 demo at once (exit code 1), after that node's own message.
+Commands are authenticated (EcoAuth, ``controller.secoc``) with a key made for the run unless
+``--no-auth`` (or ``--key FILE`` to use your own).
 """
 
 from __future__ import annotations
@@ -68,10 +70,11 @@ def run_closed_loop(
     explore: bool = False,
     seed: int = 0,
     timeout_s: float = 1800.0,
+    key_file: Path | None = None,
 ) -> tuple[dict, dict, float]:
     """Run controller + plant processes to the end of ``cycle``; returns (plant, controller
     summaries, wall time). A node that exits with an error stops the other one at once and
-    raises :class:`DemoError`."""
+    raises :class:`DemoError`. With ``key_file`` both nodes authenticate commands (EcoAuth)."""
     bus = ["-i", interface, "-c", str(channel)]
     ctl_json, plant_json = workdir / "controller.json", workdir / "plant.json"
     ctl_cmd = _cli(
@@ -91,6 +94,9 @@ def run_closed_loop(
         "--seed",
         str(seed),
     )
+    if key_file is not None:
+        ctl_cmd += ["--key", str(key_file)]
+        plant_cmd += ["--key", str(key_file)]
     if realtime:
         plant_cmd.append("--realtime")
     if log is not None:
@@ -151,6 +157,10 @@ def _preflight(args: argparse.Namespace) -> str:
     else:
         policy = str(check_policy_file(args.policy or DEFAULT_POLICY).resolve())
     Codec.load()
+    if args.key is not None:
+        from controller.secoc import load_key
+
+        load_key(args.key)  # a bad key file is one line here, not a node failing later
     if args.log is not None:
         writers = getattr(can.io.logger, "MESSAGE_WRITERS", None)
         suffix = "".join(args.log.suffixes[-2:]) if args.log.suffix == ".gz" else args.log.suffix
@@ -190,6 +200,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--realtime", action="store_true", help="plant follows the wall clock (HIL)")
     p.add_argument("--log", type=Path, help="log the whole bus (.blf/.asc/.log by suffix)")
     p.add_argument("--json", type=Path, help="write both nodes' summaries and the comparison")
+    auth = p.add_mutually_exclusive_group()
+    auth.add_argument(
+        "--key", type=Path, help="command authentication key file (default: a new one per run)"
+    )
+    auth.add_argument(
+        "--no-auth", action="store_true", help="send TSC1/XBR/TC1 unauthenticated (no EcoAuth)"
+    )
     args = p.parse_args(argv)
 
     from controller.bus import open_bus
@@ -220,8 +237,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     try:
         with tempfile.TemporaryDirectory() as tmp:
+            key = args.key
+            if key is None and not args.no_auth:
+                from controller.secoc import write_key_file
+
+                key = write_key_file(Path(tmp) / "demo.key")  # authenticated by default
             plant, ctl, wall = run_closed_loop(
-                interface, channel, policy, args.cycle, Path(tmp), args.realtime, args.log
+                interface,
+                channel,
+                policy,
+                args.cycle,
+                Path(tmp),
+                args.realtime,
+                args.log,
+                key_file=key,
             )
     except DemoError as exc:
         print(f"ecoshift demo: {exc}", file=sys.stderr)
@@ -251,6 +280,14 @@ def main(argv: list[str] | None = None) -> int:
         f"controller modes {ctl['modes']}; cycle latency p50 {lat['p50']:.0f} us, "
         f"p99 {lat['p99']:.0f} us"
     )
+    auth = plant["bus"].get("auth")
+    if auth is not None:
+        print(
+            f"commands authenticated (EcoAuth): {auth['verified_groups']} groups verified, "
+            f"refused {auth['refused'] or 'none'}"
+        )
+    else:
+        print("commands NOT authenticated (--no-auth)")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(

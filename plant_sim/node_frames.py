@@ -30,6 +30,7 @@ from plant_sim.vehicle import ActuatorCommand, GearRequest, PlantOutputs
 
 #: The controller's commands the plant applies.
 COMMANDS = ("TSC1", "XBR", "TC1")
+_INTERPRET = {"TSC1": interpret_tsc1, "XBR": interpret_xbr, "TC1": interpret_tc1}
 
 
 class NodeFrames:
@@ -42,8 +43,11 @@ class NodeFrames:
         link: BusLink,
         stats: NodeStats,
         eco_enable_after_s: float | None,
+        verifier=None,
     ) -> None:
         self.codec = codec
+        self.verifier = verifier
+        """A ``controller.secoc.Verifier``: commands count only once their EcoAuth verifies."""
         self.encoder = encoder
         self.link = link
         self.stats = stats
@@ -134,12 +138,15 @@ class NodeFrames:
         st.received[name] += 1
         if can_id & 0xFF != CONTROLLER_ADDRESS:
             return None
-        if name == "TSC1":
-            self.commands["TSC1"] = (interpret_tsc1(d), time.perf_counter())
-        elif name == "XBR":
-            self.commands["XBR"] = (interpret_xbr(d), time.perf_counter())
-        elif name == "TC1":
-            self.commands["TC1"] = (interpret_tc1(d), time.perf_counter())
+        if name in _INTERPRET:
+            meaning = _INTERPRET[name](d)
+            if self.verifier is None:
+                self.commands[name] = (meaning, time.perf_counter())
+            else:  # held until its authenticator verifies (controller.secoc)
+                self.verifier.hold(name, bytes(msg.data), meaning)
+        elif name == "EcoAuth" and self.verifier is not None:
+            for n, meaning in self.verifier.verify(bytes(msg.data)):
+                self.commands[n] = (meaning, time.perf_counter())
         elif name == "EcoStatus":
             return d
         return None

@@ -114,8 +114,11 @@ class PlantNode:
         grade: GradeProfile | None = None,
         log_writer=None,
         progress: bool = False,
+        verifier=None,
     ) -> None:
         self.config = NodeConfig() if config is None else config
+        self.verifier = verifier
+        """A ``controller.secoc.Verifier`` (``--key``): see :class:`NodeFrames`."""
         cfg = self.config
         self.params = PlantParams(control_period_s=cfg.control_period_s)
         self.plant = SingleVehiclePlant(
@@ -135,7 +138,7 @@ class PlantNode:
         )
         self.stats = NodeStats(clock=cfg.clock)
         self.frames = NodeFrames(
-            self.codec, self.encoder, self.link, self.stats, cfg.eco_enable_after_s
+            self.codec, self.encoder, self.link, self.stats, cfg.eco_enable_after_s, verifier
         )
         self.progress = progress
         self._k = 0
@@ -440,6 +443,7 @@ class PlantNode:
                 "frames_sent": self.link.frames_sent,
                 "frames_received": self.link.frames_received,
                 "frames_logged": self.link.frames_logged,
+                "auth": None if self.verifier is None else self.verifier.stats.as_dict(),
             }
         )
         return NodeResult(

@@ -218,6 +218,13 @@ def format_summary(result: NodeResult) -> str:
     if n_rej:
         details = {k: v for k, v in rej.items() if v}
         lines.append(f"rejected frames: {details}")
+    auth = b.get("auth")
+    if auth is not None:
+        lines.append(
+            f"authenticated commands: {auth['verified_groups']} groups verified, applied "
+            f"{auth['applied']}, refused {auth['refused'] or 'none'}, never authenticated "
+            f"{auth['unauthenticated'] or 'none'}"
+        )
     if result.error is not None:
         lines.append(f"run INCOMPLETE after {b['periods']} periods: {result.error}")
     elif not result.completed:
