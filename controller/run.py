@@ -24,11 +24,13 @@ file (unless ``--passive-on-refusal``: then the process runs, PASSIVE, as a vehi
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import signal
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import can
@@ -58,6 +60,12 @@ PLANT_MESSAGES = (
     "EcoSwitches",
 )
 LATENCY_BINS_US = (50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
+#: Percentiles are over the last this many cycles (2.8 h at 10 Hz): a process that runs for
+#: days keeps constant memory (the soak found ~1.6 MB per ftp_hudds drive with a list); the
+#: histogram and the maxima cover every cycle.
+LATENCY_WINDOW = 100_000
+#: The summary keeps the first this many mode transitions (the count is in ``modes``).
+MAX_TRANSITIONS = 200
 _STATUS = {
     j1939.Status.VALID: sv.SignalStatus.VALID,
     j1939.Status.NOT_AVAILABLE: sv.SignalStatus.NOT_AVAILABLE,
@@ -197,8 +205,11 @@ class Controller:
         self.logger = logger
         self.period_s = period_s
         self.cycles = 0
-        self.latencies_us: list[float] = []
-        self.cpu_us: list[float] = []
+        self.latencies_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.latency_counts = [0] * (len(LATENCY_BINS_US) + 1)
+        self.latency_max_us = 0.0
+        self.cpu_max_us = 0.0
+        self.cpu_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
         """CPU time this thread spent on each cycle (pipeline and sends): the wall latency minus
         this is time the OS gave to other processes (on a shared HIL host, not the controller's
         own cost)."""
@@ -217,6 +228,7 @@ class Controller:
         the process fuzz); off by default, it costs a second pass over the inputs per cycle."""
         self.envelope_checked = 0
         self.envelope_violations: list[str] = []
+        self.envelope_count = 0
 
     def _check(self, cmd: sv.Command, r: Readings) -> None:
         if not self.check_envelope:
@@ -225,7 +237,9 @@ class Controller:
         self.envelope_checked += 1
         if not sv.command_in_envelope(cmd, inputs, self.pipeline.limits):
             bad = sv.envelope_violations(cmd, inputs, self.pipeline.limits)
-            self.envelope_violations.append(f"cycle {self.cycles}: {bad}")
+            self.envelope_count += 1
+            if len(self.envelope_violations) < 5:
+                self.envelope_violations.append(f"cycle {self.cycles}: {bad}")
 
     @property
     def now_s(self) -> float:
@@ -261,11 +275,16 @@ class Controller:
         self.command = res.command
         self._check(res.command, r)
         self.modes[res.command.mode.name] = self.modes.get(res.command.mode.name, 0) + 1
-        if res.mode_changed or self.cycles <= 3:
+        if (res.mode_changed or self.cycles <= 3) and len(self.transitions) < MAX_TRANSITIONS:
             self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")
         self._send(self._commands(res.command, res.action))
-        self.latencies_us.append((time.perf_counter() - t_trigger) * 1e6)
-        self.cpu_us.append((time.thread_time() - cpu_start) * 1e6)
+        lat = (time.perf_counter() - t_trigger) * 1e6
+        cpu = (time.thread_time() - cpu_start) * 1e6
+        self.latencies_us.append(lat)
+        self.cpu_us.append(cpu)
+        self.latency_counts[bisect.bisect_right(LATENCY_BINS_US, lat)] += 1
+        self.latency_max_us = max(self.latency_max_us, lat)
+        self.cpu_max_us = max(self.cpu_max_us, cpu)
 
     def watchdog(self, wall_since_trigger_s: float) -> None:
         """No trigger for too long: age everything by the wall time and let the supervisor act."""
@@ -276,6 +295,7 @@ class Controller:
         self._check(self.command, r)
         if self.command.mode is not was:
             self.handbacks_on_watchdog += 1
+        if self.command.mode is not was and len(self.transitions) < MAX_TRANSITIONS:
             self.transitions.append(
                 f"watchdog after {wall_since_trigger_s:.3f} s: {self.command.mode.name}"
             )
@@ -284,17 +304,17 @@ class Controller:
     def summary(self) -> dict:
         lat = np.asarray(self.latencies_us) if self.latencies_us else np.zeros(1)
         cpu = np.asarray(self.cpu_us) if self.cpu_us else np.zeros(1)
-        counts, _ = np.histogram(lat, bins=(0, *LATENCY_BINS_US, math.inf))
+        counts = self.latency_counts
         st = self.pipeline.state.stats
         return {
             "controller": getattr(self.pipeline.policy, "name", "policy"),
             "cycles": self.cycles,
             "modes": self.modes,
-            "transitions": self.transitions[:200],
+            "transitions": self.transitions,
             "latency_us": {
                 "p50": float(np.percentile(lat, 50)),
                 "p99": float(np.percentile(lat, 99)),
-                "max": float(lat.max()),
+                "max": self.latency_max_us,
                 "histogram": {
                     f"<{b}" if b != math.inf else f">={LATENCY_BINS_US[-1]}": int(c)
                     for b, c in zip((*LATENCY_BINS_US, math.inf), counts)
@@ -303,7 +323,7 @@ class Controller:
             "cpu_us": {
                 "p50": float(np.percentile(cpu, 50)),
                 "p99": float(np.percentile(cpu, 99)),
-                "max": float(cpu.max()),
+                "max": self.cpu_max_us,
             },
             "supervisor": {k: getattr(st, k) for k in st.__dataclass_fields__},
             "frames": {
@@ -321,7 +341,7 @@ class Controller:
             "auth": None if self.auth is None else {"groups": self.auth.groups},
             "envelope": {
                 "checked": self.envelope_checked,
-                "violations": len(self.envelope_violations),
+                "violations": self.envelope_count,
                 "first": self.envelope_violations[:5],
             },
         }
