@@ -500,15 +500,15 @@ def main(argv: list[str] | None = None) -> int:
         except KeyFileError as exc:
             print(f"ecoshift controller: {exc}", file=sys.stderr)
             return 2
-    else:
-        print(
-            "ecoshift controller: warning: no --key: commands are sent unauthenticated",
-            file=sys.stderr,
-        )
     pipeline, policy_id, refused = build_pipeline(args)
     if refused and not args.passive_on_refusal:
         print(f"ecoshift controller: policy refused: {refused}", file=sys.stderr)
         return 2
+    if auth is None:  # after the checks that end the run, so a refusal stays one line
+        print(
+            "ecoshift controller: warning: no --key: commands are sent unauthenticated",
+            file=sys.stderr,
+        )
     if refused:
         print(f"ecoshift controller: policy refused, staying PASSIVE: {refused}", file=sys.stderr)
     label = f"PASSIVE (refused {args.policy})" if refused else getattr(pipeline.policy, "name", "?")

@@ -118,6 +118,8 @@ def _message_lines(stderr: str) -> list[str]:
             continue
         if line[0].isspace():
             continue  # a usage continuation or a hint under the message
+        if ": warning: " in line:
+            continue  # a warning beside the error (e.g. "no --key") is not a second error
         in_usage = False
         out.append(line)
     del in_usage

@@ -6,7 +6,9 @@ under a second) and fails when:
 * ``controller/`` imports ``plant_sim``, ``training``, ``canlog`` or ``ecoshift`` (what goes to
   an ECU must not need the simulator, the learner, the log decoder or the CLI);
 * ``plant_sim/`` imports ``training``; ``canlog/`` imports ``plant_sim`` or ``training``;
-  nothing but ``ecoshift/`` imports ``ecoshift`` (the CLI front end is a leaf);
+  nothing but ``ecoshift/`` imports ``ecoshift`` (the CLI front end is a leaf), except a
+  function-level import of ``ecoshift.scale`` (the optional Ray paths of ``--ray``) outside
+  ``controller/``;
 * anything outside ``training/`` imports ``torch`` (or ``stable_baselines3``, which needs it);
 * the modules of one package import each other in a circle.
 
@@ -118,7 +120,8 @@ def rule_violations(imports: list[Import]) -> list[str]:
     for imp in imports:
         pkg, top = imp.importer.split(".")[0], imp.target.split(".")[0]
         where = f"{imp.importer} line {imp.line}{' (lazy)' if imp.lazy else ''}"
-        if top in FORBIDDEN.get(pkg, ()):
+        ray_path = imp.lazy and imp.target.startswith("ecoshift.scale") and pkg != "controller"
+        if top in FORBIDDEN.get(pkg, ()) and not ray_path:
             out.append(f"{where}: {pkg}/ must not import {top} (imports {imp.target})")
         if top in TRAINING_ONLY and pkg != "training":
             out.append(f"{where}: {top} is imported only inside training/ (imports {imp.target})")

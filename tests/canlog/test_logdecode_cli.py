@@ -35,7 +35,11 @@ def test_per_message_parquet_matches_memory(tmp_path, log_path, project_db) -> N
     assert t.column("timestamp").to_numpy().tolist() == mem.timestamp_s.tolist()
     assert t.column("source_address").to_numpy().tolist() == mem.source_address.tolist()
     speed = t.column("EngSpeed")
-    assert speed.null_count == int((~mem.valid("EngSpeed")).sum()) > 0
+    assert speed.null_count == int((~mem.valid("EngSpeed")).sum())
+    # some EEC1 column holds nulls in random payloads (N/A ranges), and Parquet keeps them all
+    null_cols = [c for c in mem.columns if int((~mem.valid(c)).sum()) > 0]
+    assert null_cols
+    assert all(t.column(c).null_count == int((~mem.valid(c)).sum()) for c in null_cols)
     got = np.array(speed.to_pylist(), dtype=object)
     ok = mem.valid("EngSpeed")
     assert (got[ok] == mem.values("EngSpeed")[ok]).all()

@@ -55,7 +55,9 @@ def test_120k_frames_identical_to_cantools(tmp_path, project_db, project_layouts
             checked += 1
     assert all(cursor[n] == len(tables[n]) for n in tables)
     assert checked > 1_000_000
-    assert nulls > 10_000  # the J1939 rule was exercised, not just valid data
+    # the J1939 rule was exercised, not just valid data (EcoAuth's MAC bytes have no N/A range,
+    # so the share of nullable fields depends on the DBC's message mix)
+    assert nulls > 5_000
     # the summary's null counts are the same values
     counted = sum(sum(c.values()) for m in summary.messages.values() for c in m.nulls.values())
     assert counted == nulls

@@ -233,12 +233,22 @@ def test_bus_failure_exits_nonzero_with_flushed_log_and_json(tmp_path):
             env={**os.environ, "PYTHONUNBUFFERED": "1"},
         )  # fmt: skip
         assert plant.stdout.readline().startswith("ecoshift plant: bus remote:")
-        time.sleep(1.0)  # let it drive a little
+        # let it drive a little: wait for its speed frames (its set-up follows the bus line)
+        watcher = can.Bus(interface="remote", channel=url)
+        try:
+            seen, deadline = 0, time.monotonic() + 120
+            while seen < 5 and time.monotonic() < deadline:
+                msg = watcher.recv(1.0)
+                if msg is not None and (msg.arbitration_id >> 8) & 0xFFFF == 0xFEF1:
+                    seen += 1
+            assert seen >= 5, "the plant drove no periods within 120 s"
+        finally:
+            watcher.shutdown()
     finally:
         stop_process(hub)
     stdout, stderr = plant.communicate(timeout=60)
     assert plant.returncode == 1, stdout + stderr
-    lines = stderr.strip().splitlines()
+    lines = [ln for ln in stderr.strip().splitlines() if ": warning: no --key" not in ln]
     assert len(lines) == 1 and lines[0].startswith("ecoshift plant: bus failed after ")
     doc = json.loads(out.read_text())
     bus = doc["bus"]
