@@ -248,5 +248,11 @@ class BaselineController:
             self.spec,
             self.engine_map,
             self.config,
+            shift_cost_gps=self._shift_costs_gps(),
         )
         return torque, cmd
+
+    def _shift_costs_gps(self) -> np.ndarray | None:
+        """Per-truck q_c overriding ``config.shift_cost_gps``; None = the config's (a sweep
+        subclass drives one q_c per truck through this)."""
+        return None

@@ -21,10 +21,7 @@ import numpy as np
 from controller.baseline import (
     BaselineConfig,
     BaselineController,
-    baseline_gear_command,
-    baseline_wheel_torque_nm,
 )
-from controller.policy_api import OBS_ACCEL_DES, OBS_GEAR, OBS_SPEED, VehicleSignals
 from plant_sim.cycles import Cycle, load_cycle
 from plant_sim.metrics import RunMetrics
 from plant_sim.params import PlantParams
@@ -41,29 +38,9 @@ class ShiftCostSweepBaseline(BaselineController):
     shift_costs_gps: tuple[float, ...] = ()
     name: str = "baseline_sweep"
 
-    def act(
-        self, obs: np.ndarray, gear_mask: np.ndarray, signals: VehicleSignals
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """The baseline's torque and shift command, each truck with its own q_c."""
-        obs = np.asarray(obs, dtype=np.float64)
-        speed = obs[:, OBS_SPEED]
-        accel_des = obs[:, OBS_ACCEL_DES]
-        gear = np.rint(obs[:, OBS_GEAR]).astype(np.int64)
-        torque = baseline_wheel_torque_nm(
-            accel_des, speed, gear, signals.clutch_engaged, signals.grade_rad, self.spec
-        )
-        cmd = baseline_gear_command(
-            speed,
-            accel_des,
-            signals.grade_rad,
-            gear,
-            gear_mask,
-            self.spec,
-            self.engine_map,
-            self.config,
-            shift_cost_gps=np.asarray(self.shift_costs_gps, dtype=np.float64),
-        )
-        return torque, cmd
+    def _shift_costs_gps(self) -> np.ndarray:
+        """Truck i drives with ``shift_costs_gps[i]``."""
+        return np.asarray(self.shift_costs_gps, dtype=np.float64)
 
 
 @dataclass(frozen=True)
