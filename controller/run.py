@@ -375,7 +375,13 @@ class Controller:
                 name = self.inputs.ingest(msg, self.now_s + self.period_s)
                 if name == TRIGGER:
                     self.last_trigger_wall = now_wall
-                    self.run_cycle(t_rx)
+                    _Stop.in_cycle = True
+                    try:
+                        self.run_cycle(t_rx)
+                    finally:
+                        _Stop.in_cycle = False
+                    if _Stop.pending:
+                        raise KeyboardInterrupt
                     if self.command.exit_requested:
                         return 3
                     if max_cycles is not None and self.cycles >= max_cycles:
@@ -427,7 +433,18 @@ def build_pipeline(args) -> tuple[ControlPipeline, int, str | None]:
     return ControlPipeline(pol, limits=limits), pol.policy_id, None
 
 
+class _Stop:
+    """SIGTERM ends the run between cycles, never inside one: a cycle that has begun sends its
+    whole command group and is counted (checked, logged) before the summary is written."""
+
+    in_cycle = False
+    pending = False
+
+
 def _interrupt(signum, frame) -> None:
+    if _Stop.in_cycle:
+        _Stop.pending = True
+        return
     raise KeyboardInterrupt
 
 
