@@ -4,6 +4,9 @@
     python bench/scale_bench.py --part evaluate --masses 9070,12000,15000,18000 --cycle nycc
     python bench/scale_bench.py --part decode --files 8 --frames 300000
     python bench/scale_bench.py --address auto    # on a cluster: its CPUs instead of 1 and 2
+    python bench/scale_bench.py --part cli        # the whole `ecoshift evaluate` process:
+                                                  # serial, --ray, and --ray joining a running
+                                                  # Ray head (start-up included)
 
 The anchor is the serial code in this process, measured in the same run: for the grid
 ``plant_sim.evaluate.run_grid_serial``, for decode ``canlog.pipeline.decode_logs`` over all
@@ -17,8 +20,13 @@ figures vary between runs: compare the ratios within one run, not across runs.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import json
 import os
 import shutil
+import signal
+import socket
+import subprocess
 import sys
 import tempfile
 import time
@@ -130,9 +138,99 @@ def bench_decode(args) -> None:
         shutil.rmtree(work, ignore_errors=True)
 
 
+def _cli_wall(argv: list[str], env: dict | None = None) -> float:
+    """Wall time of one ``ecoshift`` process, start-up included; a failure ends the bench."""
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "ecoshift.cli", *argv], capture_output=True,
+                       text=True, env=env)  # fmt: skip
+    dt = time.perf_counter() - t
+    if r.returncode != 0:
+        raise SystemExit(f"scale_bench: {' '.join(argv[:3])} ... exited {r.returncode}: "
+                         f"{(r.stderr.strip().splitlines() or ['?'])[-1]}")  # fmt: skip
+    return dt
+
+
+def _start_head(port: int) -> subprocess.Popen:
+    """A one-node Ray cluster on this machine (loopback, 2 CPUs, no dashboard), as a user's
+    ``ray start --head`` gives, so ``--address`` measures joining a running cluster. ``--block``
+    keeps it in the foreground of its own session: stopping it stops only what it started
+    (never another Ray on this machine)."""
+    head = subprocess.Popen(
+        ["ray", "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+         "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        env={**os.environ, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"},  # loopback only
+    )  # fmt: skip
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        if head.poll() is not None:
+            raise SystemExit(f"scale_bench: `ray start --head` exited {head.returncode}")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                time.sleep(2.0)  # the GCS listens before the raylet has registered
+                return head
+        time.sleep(0.2)
+    _stop_head(head)
+    raise SystemExit("scale_bench: the Ray head did not come up in 60 s")
+
+
+def _stop_head(head: subprocess.Popen) -> None:
+    try:
+        os.killpg(head.pid, signal.SIGTERM)
+        head.wait(30)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(head.pid, signal.SIGKILL)
+
+
+def bench_cli(args) -> None:
+    """The figure a user sees: the whole ``ecoshift evaluate`` process on the same grid, serial,
+    with an embedded Ray (its start-up paid by the command) and joining a running head."""
+    masses = args.cli_masses.split(",")
+    grid = ["evaluate", "--controller", "baseline", "--cycle", args.cli_cycle]
+    for m in masses:
+        grid += ["--mass", m]
+    work = Path(tempfile.mkdtemp(prefix="scale_bench_cli_", dir=args.workdir))
+    print(f"ecoshift evaluate CLI: baseline on {args.cli_cycle} x {len(masses)} masses "
+          f"= {len(masses)} runs, whole process (start-up included)")  # fmt: skip
+    try:
+        serial = _cli_wall([*grid, "--json", str(work / "serial.json")])
+        print(_row("serial `ecoshift evaluate` (anchor)", serial, serial))
+        for n in (1, 2):
+            dt = _cli_wall([*grid, "--json", str(work / f"ray{n}.json"), "--ray",
+                            "--num-cpus", str(n)])  # fmt: skip
+            print(_row(f"--ray, embedded Ray, {n} CPU{'s' * (n > 1)}", dt, serial))
+        port = 20000 + os.getpid() % 20000
+        head = _start_head(port)
+        try:
+            env = {**os.environ, "RAY_ADDRESS": f"127.0.0.1:{port}"}
+            dt = _cli_wall([*grid, "--json", str(work / "head.json"), "--ray"], env=env)
+            print(_row("--ray joining a running head (2 CPUs)", dt, serial))
+        finally:
+            _stop_head(head)
+        ref = _strip_wall(json.loads((work / "serial.json").read_text()))
+        same = all(_strip_wall(json.loads((work / f"{k}.json").read_text())) == ref
+                   for k in ("ray1", "ray2", "head"))  # fmt: skip
+        print(f"  same JSON as the serial run (wall times aside): {same}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _strip_wall(doc):
+    """The JSON without measured wall times (the only field a Ray run may change)."""
+    if isinstance(doc, dict):
+        return {k: _strip_wall(v) for k, v in doc.items() if k != "wall_time_s"}
+    if isinstance(doc, list):
+        return [_strip_wall(v) for v in doc]
+    return doc
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--part", choices=("evaluate", "decode", "both"), default="both")
+    p.add_argument("--part", choices=("evaluate", "decode", "cli", "both", "all"), default="both")
+    p.add_argument("--cli-cycle", default="ftp_hudds", help="CLI part: grid cycle")
+    p.add_argument("--cli-masses", default="9070,10000,11000,12000,13000,14000,15000,16000",
+                   help="CLI part: plant masses, kg")  # fmt: skip
     p.add_argument("--cycle", default="nycc", help="grid cycle (default nycc)")
     p.add_argument("--masses", default="9070,11000,13000,15000", help="grid plant masses, kg")
     p.add_argument("--files", type=int, default=8, help="fleet logs (default 8)")
@@ -141,10 +239,12 @@ def main() -> None:
     p.add_argument("--address", default=None, help="Ray cluster instead of the embedded Ray")
     args = p.parse_args()
     print(f"machine: {_load()} at the start (shared: other jobs run beside this benchmark)")
-    if args.part in ("evaluate", "both"):
+    if args.part in ("evaluate", "both", "all"):
         bench_evaluate(args)
-    if args.part in ("decode", "both"):
+    if args.part in ("decode", "both", "all"):
         bench_decode(args)
+    if args.part in ("cli", "all"):
+        bench_cli(args)
     print(f"machine: {_load()} at the end")
 
 

@@ -44,6 +44,26 @@ def resolve_address(address: str | None) -> str | None:
     return address or os.environ.get("RAY_ADDRESS") or None
 
 
+def is_loopback(address: str) -> bool:
+    """A cluster address on this machine's loopback (``ray start --head
+    --node-ip-address=127.0.0.1``): the driver must then keep 127.0.0.1 too, where Ray would
+    otherwise swap it for the machine's network address and miss the head."""
+    host = address.split("://")[-1].rsplit(":", 1)[0].strip("[]")
+    return host in ("127.0.0.1", "localhost", "::1")
+
+
+def use_cluster_token() -> None:
+    """A Ray 2.60 cluster started with ``ray start`` requires its token (``~/.ray/auth_token``,
+    or ``RAY_AUTH_TOKEN`` / ``RAY_AUTH_TOKEN_PATH``), but a driver joining it sends the token
+    only with ``RAY_AUTH_MODE=token``; without it the join fails with "InvalidAuthToken" after
+    a long wait. Set that mode when a token is there and the user chose no mode."""
+    if os.environ.get("RAY_AUTH_MODE"):
+        return
+    token_file = os.environ.get("RAY_AUTH_TOKEN_PATH") or os.path.expanduser("~/.ray/auth_token")
+    if os.environ.get("RAY_AUTH_TOKEN") or os.path.isfile(token_file):
+        os.environ["RAY_AUTH_MODE"] = "token"
+
+
 def local_init_kwargs(num_cpus: int | None = None) -> dict[str, Any]:
     """``ray.init`` arguments of the embedded instance: loopback only, no dashboard."""
     kw: dict[str, Any] = {
@@ -80,7 +100,9 @@ def ray_session(address: str | None = None, num_cpus: int | None = None) -> Iter
     left running; one started here is shut down on exit.
     """
     target = resolve_address(address)
-    ray = import_ray(local=target is None)
+    if target:
+        use_cluster_token()
+    ray = import_ray(local=target is None or is_loopback(target))
     if ray.is_initialized():
         yield ray
         return
