@@ -53,6 +53,10 @@ from training.config import add_kl_bound_flags, apply_kl_bound_flags
 __all__ = ["build_parser", "fit_behaviour_model", "iterate_main", "main", "train_from_logs"]
 
 
+OFFLINE_RUN_FILES = ("last.pt", "curves.csv", "quality.json", "run.json")
+"""What an offline run writes into ``--out`` (and what ``--overwrite`` replaces)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="ecoshift train --from-logs",
@@ -69,6 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dbc", type=Path, default=None, help="DBC (default: the shipped ecoshift DBC)")
     p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run in a non-empty OUT (its checkpoint, curves, quality and run "
+        "record); without it a non-empty OUT is refused",
+    )
     p.add_argument("--export", type=Path, metavar="P.onnx", help="export the trained policy here")
     p.add_argument("--preset", default="cpu", help="learner preset: cpu or paper (default cpu)")
     p.add_argument("--reward", default="A", choices=("A", "B"), help="eq. (7) weight set")
@@ -226,6 +236,9 @@ def train_from_logs(args: argparse.Namespace, argv: list[str]) -> dict:
     lcfg = apply_kl_bound_flags(preset.learner, args)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
+    if getattr(args, "overwrite", False):  # asked for: only the run's own files go
+        for name in OFFLINE_RUN_FILES:
+            (out / name).unlink(missing_ok=True)
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     command = shlex.join(["ecoshift", "train", *argv])
@@ -479,6 +492,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
+        from training.train import check_out_dir
+
+        check_out_dir(args.out, resume=False, overwrite=args.overwrite, can_resume=False)
         train_from_logs(args, argv)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"ecoshift train --from-logs: error: {exc}", file=sys.stderr)

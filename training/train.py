@@ -242,9 +242,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="EPSILON",
         help="behaviour samples the gear from (1-EPSILON) pi + EPSILON uniform (default 0)",
     )
-    p.add_argument(
-        "--bc-shift-weight", type=float, help="clone's shift-class weight (default 1)"
-    )
+    p.add_argument("--bc-shift-weight", type=float, help="clone's shift-class weight (default 1)")
     p.add_argument(
         "--baseline-share",
         type=float,
@@ -300,7 +298,7 @@ def _apply_run_defaults(args: argparse.Namespace) -> None:
             setattr(args, key, value)
 
 
-def check_out_dir(out: Path, resume: bool, overwrite: bool) -> None:
+def check_out_dir(out: Path, resume: bool, overwrite: bool, can_resume: bool = True) -> None:
     """Refuse to start a fresh run in a non-empty run directory: starting over deletes its
     checkpoints, and an interrupted new run would leave nothing of either."""
     if resume and overwrite:
@@ -312,9 +310,10 @@ def check_out_dir(out: Path, resume: bool, overwrite: bool) -> None:
     found = sorted(p.name for p in out.iterdir())
     if found:
         shown = ", ".join(found[:5]) + (", …" if len(found) > 5 else "")
+        resume_hint = "--resume continues that run, " if can_resume else ""
         raise ValueError(
-            f"--out {out} is not empty ({shown}): --resume continues that run, --overwrite "
-            "replaces it, or choose another --out"
+            f"--out {out} is not empty ({shown}): {resume_hint}--overwrite replaces it, or "
+            "choose another --out"
         )
 
 

@@ -349,6 +349,18 @@ def test_missing_mu_behaviour_cloning(drive, tmp_path, capsys):
     assert "estimated by behaviour cloning" in text
     q = json.loads((tmp_path / "r" / "quality.json").read_text())
     assert q["bad_records"] == 2 and q["behaviour_mu"] == {"bc": q["transitions_kept"]}
+    # the same --out again: refused before any work, the run's files untouched
+    argv = ["--from-logs", str(damaged_log), "--out", str(tmp_path / "r"), "--updates", "1",
+            "--critic-warmup-updates", "1", "--bc-steps", "5", "--no-progress"]  # fmt: skip
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r").iterdir()}
+    assert offline.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is not empty" in err and "--overwrite" in err and "--resume" not in err
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "r").iterdir()} == before
+    (tmp_path / "r" / "notes.txt").write_text("mine")
+    assert offline.main([*argv, "--overwrite"]) == 0  # replaces the run's files only
+    assert (tmp_path / "r" / "notes.txt").read_text() == "mine"
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["learner_updates"] == 2
 
 
 def test_collect_train_rounds(drive, tmp_path, capsys):
