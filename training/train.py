@@ -317,6 +317,25 @@ def check_out_dir(out: Path, resume: bool, overwrite: bool, can_resume: bool = T
         )
 
 
+MIN_DRIVE_M = 100.0
+"""A training or evaluation cycle must cover at least this distance: MPG (and so every gain
+the run reports and selects by) is undefined on a cycle that stands still."""
+
+
+def check_drive(cycle) -> None:
+    """Refuse a cycle too short to drive on, naming it (a 20 s slice of idle gave MPG 0 and a
+    division by zero after minutes of training)."""
+    import numpy as np
+
+    v, t = cycle.speed_mps, cycle.time_s
+    metres = float(np.sum(0.5 * (v[1:] + v[:-1]) * np.diff(t)))
+    if metres < MIN_DRIVE_M:
+        raise ValueError(
+            f"cycle {cycle.name} covers {metres:.0f} m in {cycle.duration_s:.0f} s: training "
+            f"and evaluation need a drive of at least {MIN_DRIVE_M:.0f} m"
+        )
+
+
 def best_summary(run: dict[str, Any], rmse_max: float) -> str:
     """The end-of-run line on the kept policy. Cycle 0 (the warm start) is kept as the fallback
     even when no cycle is admissible; the line then says why instead of ``score -inf``."""
@@ -454,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         from plant_sim.cycles import load_cycle
 
         for c in (args.cycle, args.eval_cycle or args.cycle):  # before torch and --out
-            load_cycle(c)
+            check_drive(load_cycle(c))
         return _train(args, argv)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"ecoshift train: error: {exc}", file=sys.stderr)

@@ -225,3 +225,14 @@ def test_smoke_preset_trains_and_exports_a_tiny_policy_end_to_end(tmp_path):
     run = load_checkpoint(out / "last.pt")["run"]
     assert run["training_cycles"] == 1 and run["training_cycle_names"] == ["nycc"]
     assert run["learner_config"]["hidden_sizes"] == [32, 32]
+
+
+def test_a_cycle_that_stands_still_is_refused_before_training(tmp_path, capsys):
+    """A 20 s slice of idle has MPG 0: it is refused up front, naming the cycle, instead of
+    dividing by zero after the warm start."""
+    idle = tmp_path / "idle.csv"
+    idle.write_text("time_s,speed_mps\n0,0\n10,0.5\n20,0\n")
+    assert main(["--preset", "smoke", "--cycle", str(idle), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "cycle idle covers 5 m in 20 s" in err and "at least 100 m" in err
+    assert not (tmp_path / "r").exists()
