@@ -35,8 +35,7 @@ def main() -> int:
         return 2
     print(f"wrote {args.png}")
     print(
-        "| run | final update | final gain | final RMSE | final shifts | pick update "
-        "| pick gain |"
+        "| run | final update | final gain | final RMSE | final shifts | pick update | pick gain |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|")
     for name, s in summary.items():
@@ -47,8 +46,10 @@ def main() -> int:
         )
     for key in ("final_gain_pct", "best_gain_pct"):
         vals = [s[key] for s in summary.values()]
-        print(f"spread of {key}: {max(vals) - min(vals):.2f} pp (min {min(vals):+.2f}, "
-              f"max {max(vals):+.2f})")
+        print(
+            f"spread of {key}: {max(vals) - min(vals):.2f} pp (min {min(vals):+.2f}, "
+            f"max {max(vals):+.2f})"
+        )
     return 0
 
 

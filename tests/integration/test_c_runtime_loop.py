@@ -54,7 +54,10 @@ def test_library_of_another_policy_keeps_the_controller_passive(hub_url, tmp_pat
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     ctl_json = tmp_path / "ctl.json"
     ctl = start_controller(
-        hub_url, str(RL_A), ctl_json, "--runtime",
+        hub_url,
+        str(RL_A),
+        ctl_json,
+        "--runtime",
         "c",
         "--c-lib",
         str(lib),

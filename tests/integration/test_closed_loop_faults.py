@@ -27,7 +27,6 @@ from controller.codec import Codec
 sys.path.insert(0, str(Path(__file__).parents[1] / "controller"))
 
 
-
 def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
     # 45 s in real time: 5 s idle, accelerate 15 s, cruise 12 s, brake 10 s, 3 s idle
     cycle = str(write_trapezoid_cycle(tmp_path / "short45.csv", 5, 15, 12, 10, 3, 14.0))
