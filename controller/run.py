@@ -222,6 +222,9 @@ class Controller:
         self.last_trigger_wall = None
         self.last_frame_wall = time.monotonic()
         self.handbacks_on_watchdog = 0
+        self.watchdog_at_cycle: deque[int] = deque(maxlen=MAX_TRANSITIONS)
+        """``cycles`` at each watchdog hand-back (the latest ones): one at the final count is
+        the plant stopping at the end of a drive; one followed by more cycles is a stall."""
         self.auth = None
         """A ``controller.secoc.Authenticator``: an EcoAuth after each TSC1/XBR/TC1 group."""
         self.check_envelope = False
@@ -296,6 +299,7 @@ class Controller:
         self._check(self.command, r)
         if self.command.mode is not was:
             self.handbacks_on_watchdog += 1
+            self.watchdog_at_cycle.append(self.cycles)
         if self.command.mode is not was and len(self.transitions) < MAX_TRANSITIONS:
             self.transitions.append(
                 f"watchdog after {wall_since_trigger_s:.3f} s: {self.command.mode.name}"
@@ -339,6 +343,8 @@ class Controller:
             },
             "foreign_sa_frames": self.inputs.foreign_sa_frames,
             "watchdog_handbacks": self.handbacks_on_watchdog,
+            "watchdog_handbacks_mid_run": self.handbacks_on_watchdog
+            - sum(1 for c in self.watchdog_at_cycle if c == self.cycles),
             "auth": None if self.auth is None else {"groups": self.auth.groups},
             "envelope": {
                 "checked": self.envelope_checked,

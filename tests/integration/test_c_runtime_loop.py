@@ -32,9 +32,10 @@ def test_c_runtime_drives_like_onnxruntime_over_the_bus(hub_url, tmp_path):
         assert summary["runtime"] == rt
         assert "policy_refused" not in summary, summary.get("policy_refused")
         why = (summary["modes"], summary["transitions"][:10])
-        if summary["watchdog_handbacks"]:
-            # the plant stalled > 3 periods of wall time (a machine loaded far beyond its cores):
-            # the controller rightly handed back, and the two runs are not comparable
+        assert summary["watchdog_handbacks"] >= 1  # the plant stopping at the end of the drive
+        if summary["watchdog_handbacks_mid_run"]:
+            # the plant stalled > 3 periods of wall time mid-drive (a machine loaded far beyond
+            # its cores): the controller rightly handed back, and the runs are not comparable
             pytest.skip(f"{rt}: watchdog hand-back on an overloaded machine: {why}")
         assert summary["modes"].get("ACTIVE", 0) > 0.5 * summary["cycles"], why
         if rt == "c":

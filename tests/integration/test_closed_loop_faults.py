@@ -158,6 +158,7 @@ def test_flood_of_unrelated_ids_does_not_break_the_cycle_deadline(hub_url, tmp_p
     summary = json.loads((tmp_path / "ctl.json").read_text())
     bus = plant["bus"]
     assert summary["watchdog_handbacks"] <= 1  # the one when the plant stops at the end
+    assert summary["watchdog_handbacks_mid_run"] == 0
     # the filters keep the flood out of the controller: it receives only what the plant sent
     # (the hub applies the acceptance filters before the frames cross the websocket)
     assert 0 < summary["frames"]["received"] <= bus["frames_sent"]
