@@ -153,10 +153,20 @@ def decode_parser() -> argparse.ArgumentParser:
         choices=("zstd", "snappy", "lz4", "gzip", "brotli", "none"),
         help="Parquet compression (default zstd)",
     )
-    p.add_argument(
-        "--no-dictionary",
+    dic = p.add_mutually_exclusive_group()
+    dic.add_argument(
+        "--dictionary",
+        dest="dictionary",
         action="store_true",
-        help="Parquet without dictionary encoding: faster on noisy signals, bigger files",
+        default=False,
+        help="Parquet integer columns dictionary-encoded: slower to write, smaller files when "
+        "signals take few values (default: delta-packed integers, byte-split floats)",
+    )
+    dic.add_argument(
+        "--no-dictionary",
+        dest="dictionary",
+        action="store_false",
+        help="the default (kept for old command lines)",
     )
     p.add_argument("--summary-json", default=None, help="also write the summary as JSON here")
     p.add_argument(
@@ -209,7 +219,7 @@ def decode_main(argv: list[str] | None = None) -> int:
                 out_sinks.append(sinks.WideSink(base, fmt, args.period, args.max_age, comp))
             else:
                 out_sinks.append(
-                    sinks.MessageFilesSink(base, fmt, comp, use_dictionary=not args.no_dictionary)
+                    sinks.MessageFilesSink(base, fmt, comp, use_dictionary=args.dictionary)
                 )
         elif args.wide:
             raise ValueError("--wide needs -o NAME.parquet or NAME.csv")

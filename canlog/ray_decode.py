@@ -243,6 +243,4 @@ def run(args, options: pipeline.DecodeOptions) -> DecodeSummary:
     comp = None if args.compression == "none" else args.compression
     progress = options.progress if options.progress is not None else sys.stderr.isatty()
     with ray_session(args.address, args.num_cpus) as ray:
-        return decode_ray(
-            ray, paths, dbc, out, fmt, comp, not args.no_dictionary, options, progress
-        )
+        return decode_ray(ray, paths, dbc, out, fmt, comp, args.dictionary, options, progress)

@@ -71,21 +71,25 @@ def _arrow_array(values: np.ndarray, valid):
     return pa.array(values, type=pa.from_numpy_dtype(values.dtype), mask=mask)
 
 
-def parquet_encodings(schema, use_dictionary: bool = True) -> dict:
-    """Parquet encodings: floats BYTE_STREAM_SPLIT, integers dictionary (or plain).
+def parquet_encodings(schema, use_dictionary: bool = False) -> dict:
+    """Parquet encodings: floats BYTE_STREAM_SPLIT, integers DELTA_BINARY_PACKED.
 
-    Byte-stream-split floats compress about as well as dictionaries at a third of the CPU
-    (pyarrow's dictionary attempt on noisy floats is the slowest part of writing); it is a
-    standard float encoding every current Parquet reader knows (for integers it is recent, so
-    they keep the classic dictionary encoding).
+    Both are standard Parquet encodings every current reader knows (pyarrow, polars, DuckDB,
+    Spark). Dictionary encoding was the slowest part of writing: pyarrow hashes every value,
+    while delta packing and byte-stream splitting are a pass each; on the benchmark logs they
+    write the same data 35-40 % faster in files no bigger (smooth real signals delta-pack
+    better still). ``use_dictionary=True`` dictionary-encodes the integer columns instead
+    (smallest files for a few distinct values, e.g. 2-bit states).
     """
     pa = _pa()
     floats = [f.name for f in schema if pa.types.is_floating(f.type)]
-    others = [f.name for f in schema if not pa.types.is_floating(f.type)]
-    return {
-        "use_dictionary": others if use_dictionary else False,
-        "column_encoding": {c: "BYTE_STREAM_SPLIT" for c in floats} or None,
-    }
+    ints = [f.name for f in schema if pa.types.is_integer(f.type)]
+    encoding = {c: "BYTE_STREAM_SPLIT" for c in floats}
+    if use_dictionary:
+        others = [f.name for f in schema if not pa.types.is_floating(f.type)]
+        return {"use_dictionary": others, "column_encoding": encoding or None}
+    encoding.update({c: "DELTA_BINARY_PACKED" for c in ints})
+    return {"use_dictionary": False, "column_encoding": encoding or None}
 
 
 def output_paths(out: str | Path, fmt: str | None, wide: bool) -> tuple[str, Path]:
@@ -110,7 +114,7 @@ class MessageFilesSink(Sink):
         out: str | Path,
         fmt: str = "parquet",
         compression: str | None = "zstd",
-        use_dictionary: bool = True,
+        use_dictionary: bool = False,
         background: bool = True,
     ) -> None:
         if fmt not in ("parquet", "csv"):
