@@ -83,6 +83,10 @@ def cli_run(log: Path, out: Path, cache: Path, extra: tuple[str, ...] = ()) -> d
         ECOSHIFT_CACHE_DIR=str(cache),
         NUMBA_CACHE_DIR=str(cache / "numba"),
     )
+    # An installed package has its bytecode compiled (pip does it); a development environment
+    # with PYTHONDONTWRITEBYTECODE would compile every module of the checkout on every run
+    # (~0.1 s a user never pays). The first run writes __pycache__ (git-ignored) like an import.
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
     t = time.perf_counter()
     res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env)
     wall = time.perf_counter() - t
