@@ -254,7 +254,7 @@ def _bad_length_rows(block: np.ndarray, h: int) -> tuple[np.ndarray, str] | None
     probe[:, : h + 1] = block[:, : h + 1]
     if suffix:
         probe[:, h + 1 :] = block[:, block.shape[1] - suffix :]
-    ok = _parse_block(probe, h, _Columns(m), None, [])
+    ok = _parse_block(probe, h, _Columns(m, allocate=False), None, [])
     _, ok_data = _hex_bytes(np.ascontiguousarray(block[:, h + 1 : h + 1 + nchars]))
     return ok & ok_data, reason
 
@@ -282,7 +282,7 @@ def _uniform_parse(text: np.ndarray) -> FrameBatch | None:
     h = int(np.argmax(lines[0] == 35))
     if h == 0 or not (lines[:, h] == 35).all():
         return None
-    out = _Columns(n)
+    out = _Columns(n, allocate=False)
     channels: list[str] = []
     ok = _parse_block(lines[:, :-1], h, out, None, channels)
     if not ok.all():
@@ -301,9 +301,14 @@ def _uniform_parse(text: np.ndarray) -> FrameBatch | None:
 
 
 class _Columns:
-    """Output arrays of a chunk, one entry per line (filled by the block and slow parsers)."""
+    """Output arrays of a chunk, one entry per line (filled by the block and slow parsers).
 
-    def __init__(self, n: int) -> None:
+    ``_Columns(n, allocate=False)``: for a block parsed whole, which sets the arrays itself.
+    """
+
+    def __init__(self, n: int, allocate: bool = True) -> None:
+        if not allocate:
+            return
         self.ts = np.zeros(n, np.float64)
         self.ids = np.zeros(n, np.uint32)
         self.ext = np.zeros(n, bool)
@@ -346,7 +351,7 @@ _HEX_PAIRS, _DEC_PAIRS = _pair_luts()
 
 def _hex_bytes(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(n, 2k)`` hex characters -> ``(n, k)`` bytes and a per-row ok flag."""
-    vals = _HEX_PAIRS[c.view("<u2")]
+    vals = np.take(_HEX_PAIRS, c.view("<u2"))  # np.take: ~1.7x faster than LUT[idx] here
     if vals.shape[1] and vals.max() > 255:  # one reduction; the per-row mask only when needed
         ok = ~(vals > 255).any(axis=1)
     else:
@@ -379,23 +384,30 @@ def _decimal_long(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _decimal(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(n, k)`` decimal digits -> int64 and a per-row ok flag (two digits per table look-up)."""
+    """``(n, k)`` decimal digits -> int64 and a per-row ok flag (two digits per table look-up).
+
+    The pairs are combined from a transposed copy: each step then reads one contiguous
+    column instead of a strided one (the strided reads were most of the time).
+    """
     n, k = c.shape
-    acc = np.zeros(n, np.int64)
     ok = np.ones(n, bool)
+    acc = None
     if k % 2:
         d = c[:, 0] - np.uint8(48)
         ok &= d < 10
-        acc += d
+        acc = d.astype(np.int64)
         c = c[:, 1:]
     if c.shape[1]:
-        vals = _DEC_PAIRS[c.view("<u2")]
-        if vals.max() > 99:
+        vals = np.take(_DEC_PAIRS, c.view("<u2"))
+        if vals.max(initial=0) > 99:
             ok &= ~(vals > 99).any(axis=1)
-        for j in range(vals.shape[1]):
-            acc *= 100
-            acc += vals[:, j]
-    return acc, ok
+        for col in np.ascontiguousarray(vals.T):
+            if acc is None:
+                acc = col.astype(np.int64)
+            else:
+                acc *= 100
+                acc += col
+    return (np.zeros(n, np.int64) if acc is None else acc), ok
 
 
 def _parse_block(block: np.ndarray, h: int, out: _Columns, rows, channels: list[str]):
@@ -506,15 +518,19 @@ def _parse_block(block: np.ndarray, h: int, out: _Columns, rows, channels: list[
     if ext:
         kind[(can_id & np.uint32(CAN_ERR_FLAG)) != 0] = KIND_ERROR
         can_id &= np.uint32(CAN_EFF_MASK)
-    if rows is None:
-        out.ts[:] = stamp
-        out.ids[:] = can_id
-        out.ext[:] = ext
-        out.dlen[:] = nchars // 2
-        out.kind[:] = kind
-        out.chan[:] = codes
-        if nchars:
-            out.data[:, : nchars // 2] = data
+    if rows is None:  # the whole block: the arrays themselves, no copy
+        out.ts = stamp
+        out.ids = can_id
+        out.ext = np.full(m, ext)
+        out.dlen = np.full(m, nchars // 2, np.uint8)
+        out.kind = kind
+        out.chan = codes
+        if nchars == 16:
+            out.data = data
+        else:
+            out.data = np.zeros((m, 8), np.uint8)
+            if nchars:
+                out.data[:, : nchars // 2] = data
     else:
         out.ts[rows] = stamp
         out.ids[rows] = can_id

@@ -12,6 +12,8 @@ import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
+
 from canlog.frames import BadRecord, FrameBatch, empty_batch
 
 FORMATS = {".log": "candump", ".asc": "asc", ".blf": "blf", ".trc": "trc", ".csv": "csv"}
@@ -44,24 +46,39 @@ def text_chunks(fh, chunk_bytes: int) -> Iterator[memoryview]:
     """Chunks of whole lines from a binary file object, without copying them twice.
 
     Each chunk is read into its own buffer (workers may still hold the previous one); the
-    partial line at the end is carried to the front of the next buffer.
+    partial line at the end is carried to the front of the next buffer. The buffers are not
+    zero-filled first (``np.empty``; a ``bytearray`` would clear 16 MB per chunk only to
+    overwrite it).
     """
     carry = b""
     while True:
-        buf = bytearray(chunk_bytes + len(carry))
+        arr = np.empty(chunk_bytes + len(carry), np.uint8)
+        buf = memoryview(arr)
         buf[: len(carry)] = carry
-        got = fh.readinto(memoryview(buf)[len(carry) :])
+        got = fh.readinto(buf[len(carry) :])
         total = len(carry) + (got or 0)
         if not got:
             if carry:
                 yield memoryview(bytes(carry))
             return
-        cut = buf.rfind(b"\n", 0, total)
+        cut = _last_newline(arr, total)
         if cut < 0:
             carry = bytes(buf[:total])
             continue
         carry = bytes(buf[cut + 1 : total])
-        yield memoryview(buf)[: cut + 1]
+        yield buf[: cut + 1]
+
+
+def _last_newline(arr: np.ndarray, end: int, window: int = 1 << 16) -> int:
+    """Index of the last ``\n`` in ``arr[:end]`` (-1 if none), searched from the end."""
+    hi = end
+    while hi > 0:
+        lo = max(0, hi - window)
+        pos = arr[lo:hi].tobytes().rfind(b"\n")
+        if pos >= 0:
+            return lo + pos
+        hi = lo
+    return -1
 
 
 def work_items(
