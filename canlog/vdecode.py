@@ -87,6 +87,27 @@ class SignalDecoder:
             for v, st in sig.choice_status.items()
             if st != j1939.Status.VALID and v <= self.max_valid
         )
+        # status names by raw value (fields under 8 bits) or by most significant byte, and
+        # of the value-table entries with a status of their own: status_counts then only
+        # counts (it classified every distinct value with Python calls before)
+        self._small_bad: list[tuple[int, str]] = []
+        self._top_names: list[str] = []
+        self._named: dict[int, str] = {}
+        if self.j1939 and sig.length < 8:
+            for v in range(1 << sig.length):
+                st = sig.status_of(v)
+                if st != j1939.Status.VALID:
+                    self._small_bad.append((v, st.name.lower()))
+        elif self.j1939:
+            shift = sig.length - 8
+            self._top_names = [
+                j1939.classify_raw(t << shift, sig.length).name.lower() for t in range(256)
+            ]
+            self._named = {
+                v: st.name.lower()
+                for v, st in sig.choice_status.items()
+                if st != j1939.Status.VALID and v <= self.mask
+            }
 
     # -- raw ---------------------------------------------------------------------------
     def raw(self, rows: np.ndarray) -> np.ndarray:
@@ -161,36 +182,31 @@ class SignalDecoder:
         """
         if valid is None:
             return {}
+        out: dict[str, int] = {}
+        if self.length < 8:
+            # one count over all values (no masking): the non-data values are known by value
+            small = raw if raw.dtype.itemsize < 8 else raw.astype(np.intp)
+            counts = np.bincount(small, minlength=1 << self.length)
+            for v, name in self._small_bad:
+                c = int(counts[v])
+                if c:
+                    out[name] = out.get(name, 0) + c
+            return out
         bad = raw[~valid]
         if not bad.shape[0]:
             return {}
-        out: dict[str, int] = {}
-
-        def add(status: j1939.Status, n: int) -> None:
-            if n:
-                name = status.name.lower()
-                out[name] = out.get(name, 0) + int(n)
-
-        if self.length < 8:
-            counts = np.bincount(bad.astype(np.intp, copy=False), minlength=1)
-            for v in np.flatnonzero(counts).tolist():
-                add(self.sig.status_of(v), int(counts[v]))
-            return out
         shift = self.length - 8
         top = (bad >> bad.dtype.type(shift)) if shift else bad
         counts = np.bincount(top.astype(np.intp), minlength=256)
-        named = {
-            v: st
-            for v, st in self.sig.choice_status.items()
-            if st != j1939.Status.VALID and v <= self.mask
-        }
-        for v, st in named.items():
+        for v, name in self._named.items():
             c = int(np.count_nonzero(bad == bad.dtype.type(v)))
             if c:
-                add(st, c)
+                out[name] = out.get(name, 0) + c
                 counts[v >> shift] -= c
+        names = self._top_names
         for t in np.flatnonzero(counts).tolist():
-            add(j1939.classify_raw(t << shift, self.length), int(counts[t]))
+            name = names[t]
+            out[name] = out.get(name, 0) + int(counts[t])
         return out
 
 
