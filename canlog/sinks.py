@@ -155,32 +155,27 @@ class MessageFilesSink(Sink):
             self._flush(max(self.cells, key=self.cells.get))
 
     def _table(self, name: str, chunks: list[MessageChunk]):
+        """One Arrow table (one row group) of the buffered chunks of a message.
+
+        Columns are chunked arrays over the decoded chunks' own numpy buffers: nothing is
+        concatenated (a copy of every value, on the thread that feeds the writers)."""
         pa = _pa()
         dec = next(d for d in self.decoder.decoders if d.name == name)
         arrays, fields = [], []
 
-        def add(col: str, values: np.ndarray, valid, meta: dict | None = None):
-            arrays.append(_arrow_array(values, valid))
-            fields.append(pa.field(col, arrays[-1].type, nullable=True, metadata=meta))
+        def add(col: str, parts: list, meta: dict | None = None):
+            got = [_arrow_array(values, valid) for values, valid in parts]
+            arrays.append(got[0] if len(got) == 1 else pa.chunked_array(got, got[0].type))
+            fields.append(pa.field(col, got[0].type, nullable=True, metadata=meta))
 
-        add("timestamp", np.concatenate([c.timestamp_s for c in chunks]), None, {"unit": "s"})
+        add("timestamp", [(c.timestamp_s, None) for c in chunks], {"unit": "s"})
         if chunks[0].source_address is not None:
-            add("source_address", np.concatenate([c.source_address for c in chunks]), None)
+            add("source_address", [(c.source_address, None) for c in chunks])
         if chunks[0].destination_address is not None:
-            add(
-                "destination_address", np.concatenate([c.destination_address for c in chunks]), None
-            )
+            add("destination_address", [(c.destination_address, None) for c in chunks])
         for sd in dec.signals:
-            vals = [c.columns[sd.name][0] for c in chunks]
-            masks = [c.columns[sd.name][1] for c in chunks]
-            if all(m is None for m in masks):
-                valid = None
-            else:
-                valid = np.concatenate(
-                    [np.ones(v.shape[0], bool) if m is None else m for v, m in zip(vals, masks)]
-                )
             meta = {"unit": sd.unit} if sd.unit else None
-            add(sd.name, np.concatenate(vals), valid, meta)
+            add(sd.name, [c.columns[sd.name] for c in chunks], meta)
         return pa.Table.from_arrays(arrays, schema=pa.schema(fields))
 
     def _flush(self, name: str) -> None:
