@@ -7,9 +7,14 @@ state frames (CCVS1, ACCS, EEC2, EBC1, ETC2, ETC1, EEC1), build s = [V_e, A_e, A
 run the actor, and encode the commands (TSC1 with counter and checksum, TC1, XBR). The anchor
 does the same with cantools (``decode_message`` / ``encode_message``) and the torch actor run
 eagerly (``torch.no_grad``). Both use the same frames, recorded from a baseline run of the
-simulator. The supervisor is timed separately (it runs in both designs). Targets: ecoshift
-p50 ≤ 30 µs, p99 ≤ 100 µs. Without ``--policy``, a freshly initialised 3×256 actor is exported
-to a temporary file (same graph and cost as a trained one).
+simulator.
+
+The figure judged against the targets (p50 ≤ 30 µs, p99 ≤ 100 µs) is the controller's whole
+cycle (``controller_cycle_bench``): the frames of a closed-loop period ingested by
+``BusInputs``, the readings, ``ControlPipeline.cycle`` (observation, actor, actuation split,
+supervisor) and the four command frames, with the supervisor ACTIVE as in a drive; wall and
+CPU time are both printed, with the load average. Without ``--policy``, a freshly initialised
+3×256 actor is exported to a temporary file (same graph and cost as a trained one).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import argparse
 import functools
 import gc
 import math
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -238,36 +244,116 @@ def bench_call(fn, n: int) -> list[int]:
     return out
 
 
-def controller_cycle_bench(periods, policy) -> list[int]:
-    """The controller process's own cycle on a trigger, minus the socket: BusInputs.ingest of
-    the period's frames, readings, ControlPipeline.cycle (observation, policy, actuation split,
-    supervisor) and the CommandEncoder frames (TSC1, XBR, TC1, EcoStatus)."""
+def recorded_bursts(n: int) -> list[list[tuple[int, bytes]]]:
+    """Per-period frames as the controller receives them in a closed-loop drive on hudds: the
+    plant node's whole burst (``plant_sim.frames.BURST_ORDER``: 10 frames, EEC3 every 250 ms,
+    EC1 over BAM every 5 s), eco enabled at 1.5 s, the baseline policy driving through the
+    controller chain (``plant_sim.pipeline_eval.CodecLink``), so the supervisor is ACTIVE on
+    most cycles as in a real drive (the 7 state frames alone leave it PASSIVE)."""
+    from controller.pipeline import BaselinePolicy, ControlPipeline
+    from plant_sim.pipeline_eval import CodecLink
+    from plant_sim.vehicle import SingleVehiclePlant
+
+    link = CodecLink()
+    burst: list[tuple[int, bytes]] = []
+    feed = link._ingest
+
+    def capture(can_id: int, data: bytes, stamp_s: float) -> None:
+        burst.append((can_id, bytes(data)))
+        feed(can_id, data, stamp_s)
+
+    link._ingest = capture
+    pipe = ControlPipeline(BaselinePolicy())
+    plant = SingleVehiclePlant("hudds")
+    out = plant.reset()
+    periods: list[list[tuple[int, bytes]]] = []
+    while len(periods) < n:
+        if plant.done:
+            out = plant.reset()
+        burst = []
+        res = pipe.cycle(link.readings(out, (len(periods) + 1) * 0.1))
+        periods.append(burst)
+        out = plant.step(link.command(res.command, out))
+    return periods
+
+
+def _controller_parts(policy):
+    """The controller process's own parts (minus the socket), as ``Controller`` builds them."""
     import can
 
     from controller.pipeline import ControlPipeline
     from controller.run import BusInputs, CommandEncoder
 
     codec = Codec.load()
-    inputs = BusInputs(codec)
-    enc = CommandEncoder(codec, policy.policy_id)
-    pipe = ControlPipeline(policy)
-    ec1 = codec.encode("EC1", {"EngReferenceTorque": 2400.0})
-    inputs.ingest(can.Message(arbitration_id=codec["EC1"].frame_id, data=ec1), 0.0)
+    return BusInputs(codec), CommandEncoder(codec, policy.policy_id), ControlPipeline(policy), can
+
+
+def controller_cycle_bench(periods, policy, modes: dict | None = None) -> tuple[list, list]:
+    """The controller process's own cycle on a trigger, minus the socket: BusInputs.ingest of
+    the period's frames, readings, ControlPipeline.cycle (observation, policy, actuation split,
+    supervisor) and the CommandEncoder frames (TSC1, XBR, TC1, EcoStatus), on the control clock
+    as ``controller.run`` keeps it. Returns (wall ns, this thread's CPU ns) per cycle: on a
+    shared machine the CPU time leaves out the time the OS gave to other processes."""
+    inputs, enc, pipe, can = _controller_parts(policy)
     msgs = [
         [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
         for frames in periods
     ]
-    clock = time.perf_counter_ns
-    out = []
+    clock, cpu = time.perf_counter_ns, time.thread_time_ns
+    wall, cpus = [], []
     for k, frames in enumerate(msgs):
         now = 0.1 * (k + 1)
+        c0 = cpu()
         t0 = clock()
         for m in frames:
             inputs.ingest(m, now)
         res = pipe.cycle(inputs.readings(now))
         cmd = res.command
         enc.tsc1(cmd), enc.xbr(cmd), enc.tc1(cmd), enc.status(cmd, True)
-        out.append(clock() - t0)
+        t1 = clock()
+        c1 = cpu()
+        wall.append(t1 - t0)
+        cpus.append(c1 - c0)
+        if modes is not None:
+            modes[cmd.mode.name] = modes.get(cmd.mode.name, 0) + 1
+    return wall, cpus
+
+
+STAGES = ("ingest (frames -> BusInputs)", "readings", "observe + actor + split", "supervisor step")
+STAGES += ("encode (TSC1, XBR, TC1, EcoStatus)",)
+
+
+def controller_stage_bench(periods, policy) -> dict[str, list[int]]:
+    """The same cycle cut into stages (``ControlPipeline.cycle`` unrolled: observe, propose,
+    supervisor inputs + ``sv.step``), wall ns per stage: where the cycle's time goes."""
+    from controller import supervisor as sv
+
+    inputs, enc, pipe, can = _controller_parts(policy)
+    msgs = [
+        [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
+        for frames in periods
+    ]
+    clock = time.perf_counter_ns
+    out: dict[str, list[int]] = {name: [] for name in STAGES}
+    lists = [out[name] for name in STAGES]
+    for k, frames in enumerate(msgs):
+        now = 0.1 * (k + 1)
+        t0 = clock()
+        for m in frames:
+            inputs.ingest(m, now)
+        t1 = clock()
+        r = inputs.readings(now)
+        t2 = clock()
+        obs, mask, drive = pipe.observe(r)
+        pipe.cycles += 1
+        proposal = pipe.propose(r, obs, mask, drive)[1] if r.reference_torque_nm else None
+        t3 = clock()
+        pipe.state, cmd, _ = sv.step(pipe.state, pipe.supervisor_inputs(r), proposal, pipe.limits)
+        t4 = clock()
+        enc.tsc1(cmd), enc.xbr(cmd), enc.tc1(cmd), enc.status(cmd, True)
+        t5 = clock()
+        for dst, a, b in zip(lists, (t0, t1, t2, t3, t4), (t1, t2, t3, t4, t5)):
+            dst.append(b - a)
     return out
 
 
@@ -428,7 +514,9 @@ def main() -> None:
     from controller.c_runtime import CPolicy, runtime_cflags
 
     torch.set_num_threads(1)
+    load_start = os.getloadavg()
     periods = recorded_frames(args.cycles)
+    bursts = recorded_bursts(args.cycles)
     per_round = max(len(periods) // 5, 1)
     with tempfile.TemporaryDirectory() as tmp:
         actor, policy = _actor_and_file(Path(tmp), args.policy)
@@ -439,6 +527,26 @@ def main() -> None:
         bench_ecoshift(periods[:300], c_fn)
         bench_anchor(periods[:100], actor)
         chunks = [periods[i : i + per_round] for i in range(0, len(periods), per_round)]
+        burst_chunks = [bursts[i : i + per_round] for i in range(0, len(bursts), per_round)]
+        cpu: dict[str, list[int]] = {"ctl_c": [], "ctl_ort": []}
+        modes: dict[str, int] = {}
+        stages: dict[str, list[int]] = {name: [] for name in STAGES}
+
+        def ctl(key, pol, k):
+            wall, c = controller_cycle_bench(burst_chunks[k % len(burst_chunks)], pol, modes)
+            cpu[key] += c
+            return wall
+
+        def staged(k):
+            for name, v in controller_stage_bench(
+                burst_chunks[k % len(burst_chunks)], cpol
+            ).items():
+                stages[name] += v
+            return []
+
+        controller_cycle_bench(bursts[:300], cpol)
+        controller_cycle_bench(bursts[:300], policy)
+        rounds = iter(range(10**9))
         res = _interleaved(
             {
                 "ort": lambda ch: bench_ecoshift(ch, ort_fn),
@@ -449,24 +557,27 @@ def main() -> None:
                     lambda: policy._sess.run_with_iobinding(policy._io1), len(ch)
                 ),
                 "c_step": lambda ch: bench_call(cpol.c.step, len(ch)),
-                "ctl_c": lambda ch: controller_cycle_bench(ch, cpol),
-                "ctl_ort": lambda ch: controller_cycle_bench(ch, policy),
+                "ctl_c": lambda ch: ctl("ctl_c", cpol, next(rounds) // 3),
+                "ctl_ort": lambda ch: ctl("ctl_ort", policy, next(rounds) // 3),
+                "stages": lambda ch: staged(next(rounds) // 3),
             },
             chunks,
         )
         sweep = [] if args.no_ort_sweep else ort_option_sweep(policy.path.read_bytes(), 3000)
         prof = [] if args.no_ort_sweep else ort_profile(policy.path.read_bytes())
         gc.enable()
+    load_end = os.getloadavg()
     pc = {k: _percentiles(v) for k, v in res.items() if v}
     o50, o99 = pc["ort"]
     c50, c99 = pc["c"]
     a50, a99 = pc["anchor"]
+    print(f"load average at start {load_start[0]:.2f}, at end {load_end[0]:.2f} (1 min; 2 cores)")
     print(
         f"cycles: {len(periods)} (hudds baseline frames, {len(STATE)} state frames per cycle), "
         "paths interleaved in 5 rounds"
     )
     print(f"C library: {cpol.library} (cc {' '.join(runtime_cflags())})")
-    print(f"{'path: decode -> actor -> encode':<44} {'p50 us':>8} {'p99 us':>8}")
+    print(f"{'path: decode -> actor -> encode':<52} {'p50 us':>8} {'p99 us':>8}")
     rows = (
         ("ecoshift codec + C actor (ctypes)", "c"),
         ("  of which C step (ctypes call)", "c_step"),
@@ -474,21 +585,40 @@ def main() -> None:
         ("  of which onnxruntime run (IOBinding)", "ort_run"),
         ("  codec alone (7 decodes + 3 encodes)", "codec"),
         ("anchor (cantools + torch eager)", "anchor"),
-        ("controller cycle, C (ingest..supervisor..encode)", "ctl_c"),
-        ("controller cycle, onnxruntime", "ctl_ort"),
     )
     for label, key in rows:
-        print(f"{label:<44} {pc[key][0]:8.1f} {pc[key][1]:8.1f}")
+        print(f"{label:<52} {pc[key][0]:8.1f} {pc[key][1]:8.1f}")
     print(
         f"ratio anchor/C: p50 {a50 / c50:.1f}x, p99 {a99 / c99:.1f}x; "
         f"anchor/onnxruntime: p50 {a50 / o50:.1f}x, p99 {a99 / o99:.1f}x; "
         f"onnxruntime/C: p50 {o50 / c50:.1f}x"
     )
-    for name, (q50, q99) in (("C", (c50, c99)), ("onnxruntime", (o50, o99))):
+    n_frames = sum(len(b) for b in bursts) / len(bursts)
+    total = sum(modes.values())
+    mix = ", ".join(f"{m} {100.0 * k / total:.0f} %" for m, k in sorted(modes.items()))
+    print(
+        f"\nTHE HOT PATH (judged against the targets): the controller's whole cycle, "
+        f"{n_frames:.1f} frames per period ingested (closed-loop hudds bursts), readings, "
+        f"observation, actor, actuation split, supervisor, 4 frames encoded; modes: {mix}"
+    )
+    print(f"{'controller cycle':<36} {'wall p50':>9} {'wall p99':>9} {'CPU p50':>8} {'CPU p99':>8}")
+    for label, key in (("C actor (ctypes)", "ctl_c"), ("onnxruntime", "ctl_ort")):
+        q50, q99 = pc[key]
+        u50, u99 = _percentiles(cpu[key])
+        print(f"{label:<36} {q50:9.1f} {q99:9.1f} {u50:8.1f} {u99:8.1f}")
+    for label, key in (("C", "ctl_c"), ("onnxruntime", "ctl_ort")):
+        q50, q99 = pc[key]
+        u50, u99 = _percentiles(cpu[key])
+        verdict = "PASS" if q50 <= 30 and q99 <= 100 else "MISSED"
         print(
-            f"targets with {name}: p50 <= 30 us: {'met' if q50 <= 30 else 'MISSED'}; "
-            f"p99 <= 100 us: {'met' if q99 <= 100 else 'MISSED'}"
+            f"target with {label} (p50 <= 30 us, p99 <= 100 us, wall): {verdict} "
+            f"(p50 {q50:.1f}, p99 {q99:.1f}; CPU time p50 {u50:.1f}, p99 {u99:.1f})"
         )
+    print(f"anchor / controller cycle C, p50: {a50 / pc['ctl_c'][0]:.1f}x")
+    print("controller cycle with C by stage (wall):")
+    for name in STAGES:
+        q50, q99 = _percentiles(stages[name])
+        print(f"  {name:<50} {q50:8.1f} {q99:8.1f}")
     if sweep:
         print("\nonnxruntime run alone, by session options (batch 1):")
         for label, q50, q99 in sweep:
@@ -497,7 +627,7 @@ def main() -> None:
         print("onnxruntime profile, mean us per call:")
         for op, us in prof:
             print(f"  {op:<44} {us:8.1f}")
-    report_authentication(periods, o50)
+    report_authentication(periods, pc["ctl_c"][0])
 
 
 if __name__ == "__main__":

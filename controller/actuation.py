@@ -29,8 +29,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from controller.drivetrain import kinematic_engine_speed_rpm
+from controller.drivetrain import RAD_S_TO_RPM, kinematic_engine_speed_rpm
 from controller.engine_map import EngineMap
+from controller.floats import np_maximum, np_minimum
 from controller.vehicle_spec import VehicleSpec
 
 
@@ -124,3 +125,33 @@ def wheel_torque_to_actuators(
     )
     xbr = brake_torque_to_xbr_accel(brake, spec.mass_kg, dt.wheel_radius_m)
     return ActuatorSplit(engine, brake, xbr)
+
+
+def wheel_torque_to_actuators_one(
+    wheel_torque_nm: float,
+    speed_mps: float,
+    gear: int,
+    clutch_engaged: bool,
+    spec: VehicleSpec,
+    engine_map: EngineMap,
+) -> tuple[float, float]:
+    """(engine torque request N m, XBR demand m/s^2) of :func:`wheel_torque_to_actuators` for
+    one vehicle in plain floats: the controller's per-cycle call, where numpy's per-call
+    overhead dominated. The same operations in the same order, with numpy's max/min semantics
+    (:mod:`controller.floats`), so bit-identical, NaN and signed zeros included.
+    """
+    dt = spec.drivetrain
+    ratios = dt.total_ratio_floats
+    ratio = ratios[min(max(gear, 1), len(ratios)) - 1]  # integers: no tie or NaN corner
+    engine_speed = np_maximum(
+        speed_mps / dt.wheel_radius_m * ratio * RAD_S_TO_RPM, dt.idle_speed_rpm
+    )
+    motoring = engine_map.motoring_torque_one(engine_speed)
+    eta = dt.driveline_efficiency
+    positive = np_maximum(wheel_torque_nm, 0.0)
+    negative = np_minimum(wheel_torque_nm, 0.0)
+    capacity = (np_minimum(motoring, 0.0) * ratio / eta) * (1.0 if clutch_engaged else 0.0)
+    engine_negative = np_maximum(negative, capacity)
+    brake = negative - engine_negative
+    engine = positive / (ratio * eta) + engine_negative * eta / ratio
+    return engine, np_minimum(brake, 0.0) / (dt.wheel_radius_m * spec.mass_kg)

@@ -123,6 +123,11 @@ class DrivetrainSpec:
         ratios.setflags(write=False)
         return ratios
 
+    @functools.cached_property
+    def total_ratio_floats(self) -> tuple[float, ...]:
+        """:attr:`total_ratios` as Python floats, for the controller's one-vehicle hot path."""
+        return tuple(float(x) for x in self.total_ratios)
+
     def total_ratio(self, gear: np.ndarray | int) -> np.ndarray:
         """Overall ratio engine speed / wheel speed for ``gear`` (1-based; clipped into range)."""
         idx = np.minimum(np.maximum(np.asarray(gear, dtype=np.int64), 1), self.num_gears) - 1
@@ -164,6 +169,25 @@ class DrivetrainSpec:
             self.max_speed_rpm,
         )
         return np.stack([down, np.ones_like(down), up], axis=-1)
+
+    def feasible_shift_one(
+        self, speed_mps: float, gear: int, shift_in_process: bool
+    ) -> tuple[bool, bool]:
+        """(down_ok, up_ok) of :meth:`feasible_shift_mask` for one vehicle in plain floats.
+
+        The controller runs one vehicle per cycle, where numpy's per-call overhead is most of
+        the cost; this is :func:`shift_feasibility` with the same operations in the same order
+        (bit-identical decisions). ``gear`` must already be a forward gear (1..num_gears).
+        """
+        ratios = self.total_ratio_floats
+        n_gears = len(ratios)
+        r_w = self.wheel_radius_m
+        speed_down = speed_mps / r_w * ratios[max(gear - 2, 0)] * RAD_S_TO_RPM
+        speed_up = speed_mps / r_w * ratios[min(gear, n_gears - 1)] * RAD_S_TO_RPM
+        free = not shift_in_process
+        down_ok = free and gear > 1 and speed_down <= self.max_speed_rpm
+        up_ok = free and gear < n_gears and speed_up >= self.idle_speed_rpm
+        return down_ok, up_ok
 
 
 def kinematic_engine_speed_rpm(

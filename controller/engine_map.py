@@ -27,6 +27,7 @@ torques; the CAN layer adds the nominal friction torque (``-motoring``) when it 
 
 from __future__ import annotations
 
+import bisect
 import csv
 import functools
 from dataclasses import dataclass
@@ -122,6 +123,18 @@ class EngineMap:
             self.curve_speed_rpm,
             self.motoring_torque_curve_nm,
         )
+
+    @functools.cached_property
+    def _motoring_curve(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return tuple(map(float, self.curve_speed_rpm)), tuple(
+            map(float, self.motoring_torque_curve_nm)
+        )
+
+    def motoring_torque_one(self, speed_rpm: float) -> float:
+        """:meth:`motoring_torque_nm` for one speed in plain floats (the controller's hot path);
+        bit-identical to ``np.interp`` (see :func:`interp_one`)."""
+        xp, fp = self._motoring_curve
+        return interp_one(speed_rpm, xp, fp)
 
     def max_power_w(self) -> float:
         """Peak of the full-load power curve (W), searched on a 1 rpm grid."""
@@ -295,6 +308,25 @@ def read_engine_info(engine: str = "engine") -> dict[str, str]:
 
 
 @functools.cache
+def interp_one(x: float, xp: tuple[float, ...], fp: tuple[float, ...]) -> float:
+    """``np.interp(x, xp, fp)`` for one value, without numpy's per-call cost (~2 us here).
+
+    The same formula as numpy's loop (clamp outside, ``fp[j]`` on a breakpoint, else
+    ``slope * (x - xp[j]) + fp[j]``), so the result is bit-identical; a NaN goes to numpy.
+    """
+    if x != x:
+        return float(np.interp(x, xp, fp))
+    if x > xp[-1]:
+        return fp[-1]
+    if x < xp[0]:
+        return fp[0]
+    j = bisect.bisect_right(xp, x) - 1
+    if j == len(xp) - 1 or xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    return slope * (x - xp[j]) + fp[j]
+
+
 def load_engine_map() -> EngineMap:
     """The shipped VECTO "Generic 220kW 7.7l Engine", built once per process."""
     data = resources.files("controller") / "data"

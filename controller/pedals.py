@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.floats import np_maximum, np_minimum
+
 #: J1939 resolution of SPN 91 and SPN 521 (%/bit).
 PEDAL_RESOLUTION_PCT = 0.4
 
@@ -111,3 +113,20 @@ def pedals_to_accel(
     accel = np.minimum(np.maximum(accelerator_pct, 0.0), 100.0) / 100.0 * accel_full_scale_mps2
     decel = np.minimum(np.maximum(brake_pct, 0.0), 100.0) / 100.0 * brake_full_scale_mps2
     return accel * np.logical_not(braking) - decel
+
+
+def pedals_to_accel_one(
+    accelerator_pct: float,
+    brake_pct: float,
+    accel_full_scale_mps2: float,
+    brake_full_scale_mps2: float,
+) -> float:
+    """:func:`pedals_to_accel` for one vehicle in plain floats (the controller's hot path).
+
+    The same operations in the same order with numpy's max/min semantics
+    (:mod:`controller.floats`), so the result is bit-identical; a numpy ufunc on a scalar costs
+    about a microsecond, this whole function less than one.
+    """
+    accel = np_minimum(np_maximum(accelerator_pct, 0.0), 100.0) / 100.0 * accel_full_scale_mps2
+    decel = np_minimum(np_maximum(brake_pct, 0.0), 100.0) / 100.0 * brake_full_scale_mps2
+    return accel * (0.0 if brake_pct > 0.0 else 1.0) - decel

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
 from controller import supervisor as sv
-from controller.actuation import wheel_torque_to_actuators
+from controller.actuation import wheel_torque_to_actuators_one
 from controller.engine_map import EngineMap, load_engine_map
-from controller.pedals import PedalMap
+from controller.pedals import PedalMap, pedals_to_accel_one
 from controller.policy import OnnxPolicy, PolicyAction
 from controller.policy_api import VehicleSignals
 from controller.vehicle_spec import VehicleSpec
@@ -94,6 +95,16 @@ class Readings:
     loop_overrun: bool = False
 
 
+class Drive(NamedTuple):
+    """The drivetrain state one cycle's observation found (for the actuation split)."""
+
+    gear: int
+    """Current gear, last good, rounded into 1..num_gears."""
+    shifting: bool
+    clutch_engaged: bool
+    """Driveline engaged, no clutch slip and no shift in process."""
+
+
 @dataclass(frozen=True)
 class CycleResult:
     command: sv.Command
@@ -103,6 +114,8 @@ class CycleResult:
     gear_mask: np.ndarray  # [3] bool
     action: PolicyAction | None
     proposal: sv.PolicyProposal | None
+    inputs: sv.SupervisorInputs | None = None
+    """What the supervisor judged this cycle (the envelope check reuses it)."""
 
 
 class BaselinePolicy:
@@ -184,10 +197,15 @@ class ControlPipeline:
 
         return ControlPipeline(open_policy(path, runtime, explore=explore, seed=seed), **kw)
 
-    def observe(self, r: Readings) -> tuple[np.ndarray, np.ndarray, VehicleSignals]:
-        """The policy's inputs from the readings (last good value where one is missing)."""
+    def observe(self, r: Readings) -> tuple[np.ndarray, np.ndarray, Drive]:
+        """The policy's inputs from the readings (last good value where one is missing).
+
+        One vehicle in plain floats: the batch functions (pedals, shift feasibility) have
+        one-vehicle twins with the same arithmetic, since numpy's per-call cost on 1-element
+        arrays was most of a cycle's time.
+        """
         last = self._last
-        last["v"] = _val(r.vehicle_speed_kph, last["v"] * 3.6) / 3.6
+        last["v"] = v = _val(r.vehicle_speed_kph, last["v"] * 3.6) / 3.6
         last["a"] = _val(r.accel_mps2, last["a"])
         last["acc"] = _val(r.accel_pedal_pct, last["acc"])
         last["brk"] = _val(r.brake_pedal_pct, last["brk"])
@@ -195,45 +213,49 @@ class ControlPipeline:
         last["cur"] = _val(r.current_gear, last["cur"])
         last["rpm"] = _val(r.engine_speed_rpm, last["rpm"])
         last["grade"] = _val(r.grade_rad, last["grade"])
-        a_des = float(self.pedals.to_accel(last["acc"], last["brk"]))
-        obs = np.array([[last["v"], last["a"], a_des, last["gear"]]])
+        p = self.pedals
+        a_des = pedals_to_accel_one(
+            last["acc"], last["brk"], p.accel_full_scale_mps2, p.brake_full_scale_mps2
+        )
+        obs = np.array([[v, last["a"], a_des, last["gear"]]])
         shifting = _val(r.shift_in_process, 0.0) >= 1.0
         engaged = _val(r.driveline_engaged, 1.0) >= 1.0 and _val(r.clutch_slip_pct, 0.0) <= 0.0
         dt = self.spec.drivetrain
-        gear = int(np.clip(round(last["cur"]), 1, dt.num_gears))
-        mask = dt.feasible_shift_mask(
-            np.array([last["v"]]), np.array([gear]), np.array([shifting])
-        ).reshape(1, 3)
+        gear = min(max(round(last["cur"]), 1), dt.num_gears)
+        down, up = dt.feasible_shift_one(v, gear, shifting)
         if self.cycles % self.gear_decision_steps:
-            mask[:, 0::2] = False  # not one of the policy's gear decision cycles: hold only
-        signals = VehicleSignals(
-            grade_rad=np.array([last["grade"]]),
-            engine_speed_rpm=np.array([last["rpm"]]),
-            shift_in_process=np.array([shifting]),
-            clutch_engaged=np.array([engaged and not shifting]),
-        )
-        return obs, mask, signals
+            down = up = False  # not one of the policy's gear decision cycles: hold only
+        mask = np.array([[down, True, up]])
+        return obs, mask, Drive(gear, shifting, engaged and not shifting)
 
-    def propose(self, r: Readings, obs, mask, signals) -> tuple[PolicyAction, sv.PolicyProposal]:
+    def signals(self, drive: Drive) -> VehicleSignals:
+        """The measured signals beside the observation, as the batch interface has them."""
+        return VehicleSignals(
+            grade_rad=np.array([self._last["grade"]]),
+            engine_speed_rpm=np.array([self._last["rpm"]]),
+            shift_in_process=np.array([drive.shifting]),
+            clutch_engaged=np.array([drive.clutch_engaged]),
+        )
+
+    def propose(
+        self, r: Readings, obs, mask, drive: Drive
+    ) -> tuple[PolicyAction, sv.PolicyProposal]:
         if isinstance(self.policy, BaselinePolicy):
-            action = self.policy.act_full(obs, mask, signals)
+            action = self.policy.act_full(obs, mask, self.signals(drive))
         else:
             action = self.policy.act_full(obs, mask)
-        dt = self.spec.drivetrain
-        gear = np.array([int(np.clip(round(self._last["cur"]), 1, dt.num_gears))])
-        split = wheel_torque_to_actuators(
-            action.wheel_torque_nm,
-            obs[:, 0],
-            gear,
-            signals.clutch_engaged,
+        engine_nm, brake = wheel_torque_to_actuators_one(
+            float(action.wheel_torque_nm[0]),
+            self._last["v"],
+            drive.gear,
+            drive.clutch_engaged,
             self.spec,
             self.engine_map,
         )
         ref = r.reference_torque_nm
         self._last["fric"] = _val(r.friction_pct, self._last["fric"])
         friction_nm = self._last["fric"] / 100.0 * ref if ref else math.nan
-        pct = sv.torque_nm_to_pct(float(split.engine_torque_nm[0]) + friction_nm, ref or math.nan)
-        brake = float(split.xbr_accel_mps2[0])
+        pct = sv.torque_nm_to_pct(engine_nm + friction_nm, ref or math.nan)
         # Saturate to what the frames can carry (TSC1 -125..125 %, XBR down to -15.687 m/s^2),
         # as the conversion of any request beyond the actuators would; NaN stays NaN, and
         # the supervisor judges it.
@@ -250,18 +272,25 @@ class ControlPipeline:
         return action, proposal
 
     def cycle(self, r: Readings, run_policy: bool = True) -> CycleResult:
-        obs, mask, signals = self.observe(r)
+        obs, mask, drive = self.observe(r)
         self.cycles += 1
         action = proposal = None
         # Without EC1's reference torque no torque request can be expressed: no proposal, so
         # the supervisor stays (or goes) passive for this cycle instead of judging a NaN.
         if run_policy and self.model_verified and r.reference_torque_nm:
-            action, proposal = self.propose(r, obs, mask, signals)
+            action, proposal = self.propose(r, obs, mask, drive)
         inputs = self.supervisor_inputs(r)
         prev_mode = self.state.mode
         self.state, command, reason = sv.step(self.state, inputs, proposal, self.limits)
         return CycleResult(
-            command, reason, command.mode is not prev_mode, obs[0], mask[0], action, proposal
+            command,
+            reason,
+            command.mode is not prev_mode,
+            obs[0],
+            mask[0],
+            action,
+            proposal,
+            inputs,
         )
 
     def tick(self, r: Readings) -> sv.Command:

@@ -85,6 +85,30 @@ def can_filters(codec: Codec) -> list[dict]:
     return out
 
 
+#: What :meth:`BusInputs.readings` decodes: Readings field -> (message, signal, scale, extra
+#: signal added to the value). One table, so the per-cycle loop does no name lookups.
+READING_SIGNALS: tuple[tuple[str, str, str, float, str | None], ...] = (
+    ("vehicle_speed_kph", "CCVS1", "WheelBasedVehicleSpeed", 1.0, None),
+    ("brake_switch", "CCVS1", "BrakeSwitch", 1.0, None),
+    ("accel_mps2", "ACCS", "LongitudinalAcceleration", 1.0, None),
+    ("accel_pedal_pct", "EEC2", "AccelPedalPos1", 1.0, None),
+    ("max_available_pct", "EEC2", "ActMaxAvailEngPercentTorque", 1.0, None),
+    ("brake_pedal_pct", "EBC1", "BrakePedalPos", 1.0, None),
+    ("engine_speed_rpm", "EEC1", "EngSpeed", 1.0, None),
+    ("driver_demand_pct", "EEC1", "DriversDemandEngPercentTorque", 1.0, None),
+    ("actual_torque_pct", "EEC1", "ActualEngPercentTorque", 1.0, "ActualEngPercentTorqueFract"),
+    ("friction_pct", "EEC3", "NominalFrictionPercentTorque", 1.0, None),
+    ("current_gear", "ETC2", "TransCurrentGear", 1.0, None),
+    ("selected_gear", "ETC2", "TransSelectedGear", 1.0, None),
+    ("shift_in_process", "ETC1", "TransShiftInProcess", 1.0, None),
+    ("output_shaft_speed_rpm", "ETC1", "TransOutputShaftSpeed", 1.0, None),
+    ("driveline_engaged", "ETC1", "TransDrivelineEngaged", 1.0, None),
+    ("clutch_slip_pct", "ETC1", "PercentClutchSlip", 1.0, None),
+    ("grade_rad", "SSI", "PitchAngle", math.pi / 180.0, None),
+)
+_NEVER_RECEIVED = sv.Reading(math.nan, math.inf, sv.SignalStatus.NOT_AVAILABLE)
+
+
 class BusInputs:
     """Latest decoded value of every plant message, stamped on the control clock."""
 
@@ -96,89 +120,112 @@ class BusInputs:
         self.bam = BamReassembler()
         self.foreign_sa_frames = 0
         self.frames = 0
+        self._ec1_id = codec["EC1"].frame_id
+        by_message: dict[str, list] = {}
+        for field_name, message, sig, scale, extra in READING_SIGNALS:
+            index = codec[message].index
+            by_message.setdefault(message, []).append(
+                (field_name, sig, index[sig], scale, -1 if extra is None else index[extra])
+            )
+        self._table = tuple((m, tuple(rows)) for m, rows in by_message.items())
+        """(message, ((field, signal, value index, scale, extra index or -1), ...)) per message."""
+        self._health_messages = tuple(
+            (pgn, codec.messages[pgn.name]) for pgn in sv.Pgn if pgn.name in codec.messages
+        )
+        self._health_cache: dict[sv.Pgn, tuple[tuple[int, int, int, int], sv.FrameHealth]] = {}
 
     def ingest(self, msg: can.Message, stamp_s: float) -> str | None:
         """Decode one received frame; returns its message name if it decoded."""
         self.frames += 1
-        can_id, data = msg.arbitration_id, bytes(msg.data)
-        if msg.is_extended_id and (can_id & 0xFF) == j1939.SA_CONTROLLER:
+        can_id, data, extended = msg.arbitration_id, bytes(msg.data), msg.is_extended_id
+        if extended and (can_id & 0xFF) == j1939.SA_CONTROLLER:
             self.foreign_sa_frames += 1  # we never receive our own frames: someone else uses 0x27
             return None
-        if msg.is_extended_id and BamReassembler.is_tp(can_id):
+        if extended and BamReassembler.is_tp(can_id):
             done = self.bam.feed(can_id, data, stamp_s)
             if done is None:
                 return None
             pgn, sa, payload = done
             if pgn != 0xFEE3 or sa != j1939.SA_ENGINE:
                 return None
-            can_id, data = self.codec["EC1"].frame_id, payload
-        d = self.codec.decode(can_id, data, msg.is_extended_id)
+            can_id, data = self._ec1_id, payload
+        d = self.codec.decode(can_id, data, extended)
         if d is None:
             return None
-        self.latest[d.name] = d
-        self.stamp[d.name] = stamp_s
-        if d.name == "EC1" and d["EngReferenceTorque"]:
+        name = d.message.layout.name
+        self.latest[name] = d
+        self.stamp[name] = stamp_s
+        if name == "EC1" and d["EngReferenceTorque"]:
             self.reference_torque_nm = float(d["EngReferenceTorque"])
-        return d.name
+        return name
 
     def reading(self, now_s: float, message: str, signal: str, scale: float = 1.0, extra=None):
         d = self.latest.get(message)
         if d is None:
-            return sv.Reading(math.nan, math.inf, sv.SignalStatus.NOT_AVAILABLE)
-        age = max(0.0, now_s - self.stamp[message])
-        v = d[signal]
+            return _NEVER_RECEIVED
+        index = d.message.index
+        return self._reading(
+            d,
+            max(0.0, now_s - self.stamp[message]),
+            signal,
+            index[signal],
+            scale,
+            -1 if extra is None else index[extra],
+        )
+
+    @staticmethod
+    def _reading(d, age: float, signal: str, i: int, scale: float, extra: int) -> sv.Reading:
+        """One signal of a decoded frame as a Reading (status from the raw value if not data)."""
+        v = d.values[i]
         if v is None:
             st = _STATUS.get(d.status_of(signal), sv.SignalStatus.IMPLAUSIBLE)
             return sv.Reading(math.nan, age, st)
         v = float(v)
-        if extra is not None:
-            fx = d[extra]
+        if extra >= 0:
+            fx = d.values[extra]
             v += float(fx) if fx is not None else 0.0
         return sv.Reading(v * scale, age)
 
     def frame_health(self) -> dict:
+        """Cumulative frame counts per PGN; a FrameHealth is rebuilt only when its counts move."""
         st = self.codec.stats
+        cache = self._health_cache
         out = {}
-        for pgn in sv.Pgn:
-            cm = self.codec.messages.get(pgn.name)
-            if cm is None:
-                continue
-            out[pgn] = sv.FrameHealth(
-                good_frames=cm.decoded_count,
-                wrong_dlc_frames=st.bad_length[pgn.name],
-                bad_counter_frames=st.bad_counter[pgn.name],
-                bad_checksum_frames=st.bad_checksum[pgn.name],
+        for pgn, cm in self._health_messages:
+            name = cm.layout.name
+            key = (
+                cm.decoded_count,
+                st.bad_length.get(name, 0),
+                st.bad_counter.get(name, 0),
+                st.bad_checksum.get(name, 0),
             )
+            hit = cache.get(pgn)
+            if hit is None or hit[0] != key:
+                hit = cache[pgn] = (key, sv.FrameHealth(*key))
+            out[pgn] = hit[1]
         return out
 
     def readings(self, now_s: float, send_failed: bool = False, bus_lost: bool = False) -> Readings:
-        r = self.reading
-        sw = self.latest.get("EcoSwitches")
+        values: dict[str, sv.Reading] = {}
+        latest, stamp, reading = self.latest, self.stamp, self._reading
+        for message, rows in self._table:
+            d = latest.get(message)
+            if d is None:
+                for row in rows:
+                    values[row[0]] = _NEVER_RECEIVED
+                continue
+            age = max(0.0, now_s - stamp[message])
+            for field_name, sig, i, scale, extra in rows:
+                values[field_name] = reading(d, age, sig, i, scale, extra)
+        sw = latest.get("EcoSwitches")
         eco = bool(sw is not None and sw["EcoAssistEnableSwitch"] == 1)
-        maxav = r(now_s, "EEC2", "ActMaxAvailEngPercentTorque")
+        if values["max_available_pct"].status is not sv.SignalStatus.VALID:
+            values["max_available_pct"] = None
         return Readings(
             now_s=now_s,
-            vehicle_speed_kph=r(now_s, "CCVS1", "WheelBasedVehicleSpeed"),
-            accel_mps2=r(now_s, "ACCS", "LongitudinalAcceleration"),
-            accel_pedal_pct=r(now_s, "EEC2", "AccelPedalPos1"),
-            brake_pedal_pct=r(now_s, "EBC1", "BrakePedalPos"),
-            brake_switch=r(now_s, "CCVS1", "BrakeSwitch"),
-            engine_speed_rpm=r(now_s, "EEC1", "EngSpeed"),
-            driver_demand_pct=r(now_s, "EEC1", "DriversDemandEngPercentTorque"),
-            actual_torque_pct=r(
-                now_s, "EEC1", "ActualEngPercentTorque", extra="ActualEngPercentTorqueFract"
-            ),
-            friction_pct=r(now_s, "EEC3", "NominalFrictionPercentTorque"),
-            current_gear=r(now_s, "ETC2", "TransCurrentGear"),
-            selected_gear=r(now_s, "ETC2", "TransSelectedGear"),
-            shift_in_process=r(now_s, "ETC1", "TransShiftInProcess"),
-            output_shaft_speed_rpm=r(now_s, "ETC1", "TransOutputShaftSpeed"),
-            driveline_engaged=r(now_s, "ETC1", "TransDrivelineEngaged"),
-            clutch_slip_pct=r(now_s, "ETC1", "PercentClutchSlip"),
-            grade_rad=r(now_s, "SSI", "PitchAngle", scale=math.pi / 180.0),
+            **values,
             reference_torque_nm=self.reference_torque_nm,
             eco_enable=eco,
-            max_available_pct=None if maxav.status is not sv.SignalStatus.VALID else maxav,
             frame_health=self.frame_health(),
             foreign_sa_frame=self.foreign_sa_frames > 0,
             send_failed=send_failed,
@@ -231,10 +278,15 @@ class Controller:
         self.envelope_violations: list[str] = []
         self.envelope_count = 0
 
-    def _check(self, cmd: sv.Command, r: Readings) -> None:
+    def _check(
+        self, cmd: sv.Command, r: Readings, inputs: sv.SupervisorInputs | None = None
+    ) -> None:
+        """Count ``cmd`` against the envelope; ``inputs``: the ones the supervisor judged (the
+        same as ``supervisor_inputs(r)``, built once per cycle)."""
         if not self.check_envelope:
             return
-        inputs = self.pipeline.supervisor_inputs(r)
+        if inputs is None:
+            inputs = self.pipeline.supervisor_inputs(r)
         self.envelope_checked += 1
         if not sv.command_in_envelope(cmd, inputs, self.pipeline.limits):
             bad = sv.envelope_violations(cmd, inputs, self.pipeline.limits)
@@ -274,7 +326,7 @@ class Controller:
         r = self.inputs.readings(self.now_s)
         res = self.pipeline.cycle(r)
         self.command = res.command
-        self._check(res.command, r)
+        self._check(res.command, r, res.inputs)
         self.modes[res.command.mode.name] = self.modes.get(res.command.mode.name, 0) + 1
         if (res.mode_changed or self.cycles <= 3) and len(self.transitions) < MAX_TRANSITIONS:
             self.transitions.append(f"cycle {self.cycles}: {res.command.mode.name}: {res.reason}")

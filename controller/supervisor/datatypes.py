@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 
@@ -286,11 +287,14 @@ class SupervisorState:
 
 _STATE_FIELDS = tuple(f.name for f in fields(SupervisorState))
 _STATS_FIELDS = tuple(f.name for f in fields(SupervisorStats))
+#: All fields of a state / stats record as one tuple (one C call instead of a getattr each).
+_state_values = operator.attrgetter(*_STATE_FIELDS)
+_stats_values = operator.attrgetter(*_STATS_FIELDS)
 
 
 def evolve(state: SupervisorState, **changes) -> SupervisorState:
     """A copy of ``state`` with ``changes`` (faster than ``dataclasses.replace`` with slots)."""
-    values = {name: getattr(state, name) for name in _STATE_FIELDS}
+    values = dict(zip(_STATE_FIELDS, _state_values(state)))
     values.update(changes)
     return SupervisorState(**values)
 
@@ -299,7 +303,7 @@ def bump_stats(stats: SupervisorStats, **inc: int) -> SupervisorStats:
     """``stats`` with the given counters increased (the same object when nothing changes)."""
     if not any(inc.values()):
         return stats
-    values = {name: getattr(stats, name) for name in _STATS_FIELDS}
+    values = dict(zip(_STATS_FIELDS, _stats_values(stats)))
     for k, v in inc.items():
         values[k] += v
     return SupervisorStats(**values)

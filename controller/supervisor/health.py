@@ -35,6 +35,9 @@ class FrameCheck:
     blockers: list[Finding]
 
 
+_NO_FRAMES = FrameHealth()
+
+
 def check_frames(state: SupervisorState, inputs: SupervisorInputs, limits: Limits) -> FrameCheck:
     """Counter/checksum strikes and consecutive wrong-length frames, from cumulative counts.
 
@@ -46,11 +49,13 @@ def check_frames(state: SupervisorState, inputs: SupervisorInputs, limits: Limit
     dlc = list(state.dlc_consecutive)
     hard: list[Finding] = []
     blockers: list[Finding] = []
+    health = inputs.frame_health
+    strikes_max, dlc_max = limits.counter_strikes_max, limits.wrong_dlc_consecutive_max
     for j, pgn in enumerate(PGNS):
-        fh = inputs.frame_health.get(pgn)
+        fh = health.get(pgn)
         if fh is None:
             continue
-        old = counts[j] or FrameHealth()
+        old = counts[j] or _NO_FRAMES
         d_good = max(0, fh.good_frames - old.good_frames)
         d_dlc = max(0, fh.wrong_dlc_frames - old.wrong_dlc_frames)
         d_bad = max(0, fh.bad_counter_frames - old.bad_counter_frames) + max(
@@ -58,21 +63,21 @@ def check_frames(state: SupervisorState, inputs: SupervisorInputs, limits: Limit
         )
         counts[j] = fh
         # Worst-case order inside one call: the bad frames first, then the good ones.
-        peak = min(limits.counter_strikes_max, strikes[j] + d_bad)
+        peak = min(strikes_max, strikes[j] + d_bad)
         strikes[j] = max(0, peak - d_good)
         dlc[j] = d_dlc if d_good > 0 else min(dlc[j] + d_dlc, 1_000_000)
         if pgn not in CRITICAL_PGNS:
             continue
-        if peak >= limits.counter_strikes_max:
+        if peak >= strikes_max:
             hard.append(
                 (
                     Cause.FRAME_INTEGRITY,
-                    f"{pgn.name} counter/checksum strikes reached {limits.counter_strikes_max}",
+                    f"{pgn.name} counter/checksum strikes reached {strikes_max}",
                 )
             )
         elif strikes[j] > 0:
             blockers.append((Cause.FRAME_INTEGRITY, f"{pgn.name} strikes {strikes[j]}"))
-        if dlc[j] >= limits.wrong_dlc_consecutive_max:
+        if dlc[j] >= dlc_max:
             hard.append(
                 (Cause.FRAME_INTEGRITY, f"{pgn.name} {dlc[j]} consecutive frames of wrong length")
             )

@@ -152,6 +152,20 @@ class Limits:
         object.__setattr__(
             self, "_stale_by_pgn", {pgn: self.stale_factor * x for pgn, x in periods.items()}
         )
+        pct, torque = (0.0, 100.0), (TORQUE_RANGE_PCT[0], TORQUE_RANGE_PCT[1])
+        rpm_max = self.engine_speed_plausible_max_rpm
+        plausible = {
+            "driver_demand_pct": torque,
+            "actual_torque_pct": torque,
+            "accel_pedal_pct": pct,
+            "brake_pedal_pct": pct,
+            "max_available_pct": pct,
+            "engine_speed_rpm": (0.0, rpm_max),
+            "vehicle_speed_kph": (0.0, self.vehicle_speed_plausible_max_kph),
+            "output_shaft_speed_rpm": (0.0, rpm_max / self.gear_ratios[-1]),
+        }
+        # [lo, hi] of every float signal (controller.supervisor.signals.plausible)
+        object.__setattr__(self, "_plausible_range", plausible)
 
     def _check_numbers(self) -> None:
         """Every field a finite number; periods, rates and ratios > 0; holds and margins >= 0."""

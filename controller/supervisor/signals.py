@@ -9,11 +9,12 @@ of the inputs (and, for hold-last-good, of the held samples in the state).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from controller.supervisor.datatypes import HeldValue, Reading, SupervisorInputs
-from controller.supervisor.enums import TORQUE_RANGE_PCT, Cause, Pgn, SignalStatus
+from controller.supervisor.enums import Cause, Pgn, SignalStatus
 from controller.supervisor.limits import Limits
 
 #: A finding: why the supervisor may not be (or stay) active, with the text for the reason.
@@ -63,41 +64,48 @@ def finite(x: object) -> bool:
 
 
 def plausible(spec: SignalSpec, v: float, limits: Limits) -> bool:
-    """Range check of a value the loop marked VALID (defence in depth, Part B row 2)."""
+    """Range check of a value the loop marked VALID (defence in depth, Part B row 2).
+
+    The float signals' ranges are derived once per :class:`Limits` (``_plausible_range``):
+    this runs for every signal on every call.
+    """
     if not finite(v):
         return False
-    if spec.kind == "bool":
+    kind = spec.kind
+    if kind == "float":
+        rng = limits._plausible_range.get(spec.name)
+        if rng is None:  # pragma: no cover - every float signal is listed
+            raise AssertionError(spec.name)
+        return rng[0] <= v <= rng[1]
+    if kind == "bool":
         return v in (0.0, 1.0)
-    if spec.kind == "gear":
-        return v == int(v) and limits.gear_plausible_min <= v <= limits.n_gears
-    n = spec.name
-    if n in ("driver_demand_pct", "actual_torque_pct"):
-        return TORQUE_RANGE_PCT[0] <= v <= TORQUE_RANGE_PCT[1]
-    if n in ("accel_pedal_pct", "brake_pedal_pct", "max_available_pct"):
-        return 0.0 <= v <= 100.0
-    if n == "engine_speed_rpm":
-        return 0.0 <= v <= limits.engine_speed_plausible_max_rpm
-    if n == "vehicle_speed_kph":
-        return 0.0 <= v <= limits.vehicle_speed_plausible_max_kph
-    if n == "output_shaft_speed_rpm":
-        return 0.0 <= v <= limits.engine_speed_plausible_max_rpm / limits.gear_ratios[-1]
-    raise AssertionError(n)  # pragma: no cover - every signal is listed above
+    return v == int(v) and limits.gear_plausible_min <= v <= limits.n_gears
 
 
 def age_ok(reading: Reading, spec: SignalSpec, limits: Limits) -> bool:
-    """Fresh: a finite, non-negative age within ``stale_factor`` periods of the PGN (row 1)."""
-    a = reading.age_s
-    return finite(a) and 0.0 <= a <= limits._stale_by_pgn[spec.pgn]
+    """Fresh: a finite, non-negative age within ``stale_factor`` periods of the PGN (row 1).
+
+    One chained comparison does it (NaN and inf fail it, the limit is finite); anything that
+    is not a number is not fresh.
+    """
+    try:
+        return 0.0 <= reading.age_s <= limits._stale_by_pgn[spec.pgn]
+    except (TypeError, ArithmeticError):
+        return False
+
+
+#: All supervised readings of an input in one call (``SIGNALS`` order).
+signal_readings = operator.attrgetter(*(s.name for s in SIGNALS))
 
 
 def raw_values(inputs: SupervisorInputs, limits: Limits) -> dict[str, float | None]:
     """Values that are fresh, VALID and in range right now; None otherwise. Stateless."""
     out: dict[str, float | None] = {}
-    for spec in SIGNALS:
-        r = getattr(inputs, spec.name)
+    valid = SignalStatus.VALID
+    for spec, r in zip(SIGNALS, signal_readings(inputs)):
         ok = (
             r is not None
-            and r.status is SignalStatus.VALID
+            and r.status is valid
             and age_ok(r, spec, limits)
             and plausible(spec, r.value, limits)
         )
@@ -108,8 +116,7 @@ def raw_values(inputs: SupervisorInputs, limits: Limits) -> dict[str, float | No
 def stale_causes(inputs: SupervisorInputs, limits: Limits) -> list[Finding]:
     """One finding per critical signal that is given but not fresh (row 1)."""
     out = []
-    for spec in SIGNALS:
-        r = getattr(inputs, spec.name)
+    for spec, r in zip(SIGNALS, signal_readings(inputs)):
         if r is None or not spec.critical or age_ok(r, spec, limits):
             continue
         out.append(
@@ -221,8 +228,7 @@ def check_signals(
     hard: list[Finding] = []
     blockers: list[Finding] = []
     n_held = 0
-    for i, spec in enumerate(SIGNALS):
-        r = getattr(inputs, spec.name)
+    for i, (spec, r) in enumerate(zip(SIGNALS, signal_readings(inputs))):
         if r is None:
             eff[spec.name] = None
             continue
