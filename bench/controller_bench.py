@@ -288,35 +288,35 @@ def _controller_parts(policy):
     return BusInputs(codec), CommandEncoder(codec, policy.policy_id), ControlPipeline(policy), can
 
 
-def controller_cycle_bench(periods, policy, modes: dict | None = None) -> tuple[list, list]:
+def controller_cycle_bench(periods, policy, modes: dict | None = None) -> tuple[list, int]:
     """The controller process's own cycle on a trigger, minus the socket: BusInputs.ingest of
     the period's frames, readings, ControlPipeline.cycle (observation, policy, actuation split,
     supervisor) and the CommandEncoder frames (TSC1, XBR, TC1, EcoStatus), on the control clock
-    as ``controller.run`` keeps it. Returns (wall ns, this thread's CPU ns) per cycle: on a
-    shared machine the CPU time leaves out the time the OS gave to other processes."""
+    as ``controller.run`` keeps it, from start-up (a fresh controller: the eco-enable edge at
+    1.5 s makes the supervisor ACTIVE from cycle 16). Returns (wall ns per cycle, this thread's
+    CPU ns for all cycles): on a shared machine the CPU time leaves out the time the OS gave to
+    other processes. It is read once per call, not per cycle: reading the thread clock is a
+    system call, and one per cycle slowed the cycles it surrounded on a loaded machine."""
     inputs, enc, pipe, can = _controller_parts(policy)
     msgs = [
         [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
         for frames in periods
     ]
-    clock, cpu = time.perf_counter_ns, time.thread_time_ns
-    wall, cpus = [], []
+    clock = time.perf_counter_ns
+    wall = []
+    c0 = time.thread_time_ns()
     for k, frames in enumerate(msgs):
         now = 0.1 * (k + 1)
-        c0 = cpu()
         t0 = clock()
         for m in frames:
             inputs.ingest(m, now)
         res = pipe.cycle(inputs.readings(now))
         cmd = res.command
         enc.tsc1(cmd), enc.xbr(cmd), enc.tc1(cmd), enc.status(cmd, True)
-        t1 = clock()
-        c1 = cpu()
-        wall.append(t1 - t0)
-        cpus.append(c1 - c0)
+        wall.append(clock() - t0)
         if modes is not None:
             modes[cmd.mode.name] = modes.get(cmd.mode.name, 0) + 1
-    return wall, cpus
+    return wall, time.thread_time_ns() - c0
 
 
 STAGES = ("ingest (frames -> BusInputs)", "readings", "observe + actor + split", "supervisor step")
@@ -527,26 +527,24 @@ def main() -> None:
         bench_ecoshift(periods[:300], c_fn)
         bench_anchor(periods[:100], actor)
         chunks = [periods[i : i + per_round] for i in range(0, len(periods), per_round)]
-        burst_chunks = [bursts[i : i + per_round] for i in range(0, len(bursts), per_round)]
-        cpu: dict[str, list[int]] = {"ctl_c": [], "ctl_ort": []}
+        start_up = bursts[:per_round]  # every round: a fresh controller from start-up
+        cpu: dict[str, list[int]] = {"ctl_c": [0, 0], "ctl_ort": [0, 0]}
         modes: dict[str, int] = {}
         stages: dict[str, list[int]] = {name: [] for name in STAGES}
 
-        def ctl(key, pol, k):
-            wall, c = controller_cycle_bench(burst_chunks[k % len(burst_chunks)], pol, modes)
-            cpu[key] += c
+        def ctl(key, pol):
+            wall, c = controller_cycle_bench(start_up, pol, modes)
+            cpu[key][0] += c
+            cpu[key][1] += len(wall)
             return wall
 
-        def staged(k):
-            for name, v in controller_stage_bench(
-                burst_chunks[k % len(burst_chunks)], cpol
-            ).items():
+        def staged():
+            for name, v in controller_stage_bench(start_up, cpol).items():
                 stages[name] += v
             return []
 
         controller_cycle_bench(bursts[:300], cpol)
         controller_cycle_bench(bursts[:300], policy)
-        rounds = iter(range(10**9))
         res = _interleaved(
             {
                 "ort": lambda ch: bench_ecoshift(ch, ort_fn),
@@ -557,9 +555,9 @@ def main() -> None:
                     lambda: policy._sess.run_with_iobinding(policy._io1), len(ch)
                 ),
                 "c_step": lambda ch: bench_call(cpol.c.step, len(ch)),
-                "ctl_c": lambda ch: ctl("ctl_c", cpol, next(rounds) // 3),
-                "ctl_ort": lambda ch: ctl("ctl_ort", policy, next(rounds) // 3),
-                "stages": lambda ch: staged(next(rounds) // 3),
+                "ctl_c": lambda ch: ctl("ctl_c", cpol),
+                "ctl_ort": lambda ch: ctl("ctl_ort", policy),
+                "stages": lambda ch: staged(),
             },
             chunks,
         )
@@ -593,26 +591,26 @@ def main() -> None:
         f"anchor/onnxruntime: p50 {a50 / o50:.1f}x, p99 {a99 / o99:.1f}x; "
         f"onnxruntime/C: p50 {o50 / c50:.1f}x"
     )
-    n_frames = sum(len(b) for b in bursts) / len(bursts)
+    n_frames = sum(len(b) for b in start_up) / len(start_up)
     total = sum(modes.values())
     mix = ", ".join(f"{m} {100.0 * k / total:.0f} %" for m, k in sorted(modes.items()))
     print(
         f"\nTHE HOT PATH (judged against the targets): the controller's whole cycle, "
-        f"{n_frames:.1f} frames per period ingested (closed-loop hudds bursts), readings, "
-        f"observation, actor, actuation split, supervisor, 4 frames encoded; modes: {mix}"
+        f"{n_frames:.1f} frames per period ingested (closed-loop hudds bursts, each round "
+        f"{len(start_up)} periods from start-up), readings, observation, actor, actuation split, "
+        f"supervisor, 4 frames encoded; modes: {mix}"
     )
-    print(f"{'controller cycle':<36} {'wall p50':>9} {'wall p99':>9} {'CPU p50':>8} {'CPU p99':>8}")
+    print(f"{'controller cycle':<36} {'wall p50':>9} {'wall p99':>9} {'CPU mean':>9}")
     for label, key in (("C actor (ctypes)", "ctl_c"), ("onnxruntime", "ctl_ort")):
         q50, q99 = pc[key]
-        u50, u99 = _percentiles(cpu[key])
-        print(f"{label:<36} {q50:9.1f} {q99:9.1f} {u50:8.1f} {u99:8.1f}")
+        print(f"{label:<36} {q50:9.1f} {q99:9.1f} {cpu[key][0] / cpu[key][1] / 1000:9.1f}")
     for label, key in (("C", "ctl_c"), ("onnxruntime", "ctl_ort")):
         q50, q99 = pc[key]
-        u50, u99 = _percentiles(cpu[key])
         verdict = "PASS" if q50 <= 30 and q99 <= 100 else "MISSED"
         print(
             f"target with {label} (p50 <= 30 us, p99 <= 100 us, wall): {verdict} "
-            f"(p50 {q50:.1f}, p99 {q99:.1f}; CPU time p50 {u50:.1f}, p99 {u99:.1f})"
+            f"(p50 {q50:.1f}, p99 {q99:.1f}; CPU time per cycle, mean "
+            f"{cpu[key][0] / cpu[key][1] / 1000:.1f})"
         )
     print(f"anchor / controller cycle C, p50: {a50 / pc['ctl_c'][0]:.1f}x")
     print("controller cycle with C by stage (wall):")
