@@ -17,11 +17,18 @@ from __future__ import annotations
 
 import argparse
 import errno
+import json
+import select
 import socket
+import struct
+import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import can
+
+from controller import remote_wire
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"
@@ -163,6 +170,9 @@ class CanPort:
 
     ``send`` never queues a stale command: it uses a zero timeout by default and raises on
     failure, so the caller (the controller's supervisor) decides what a failed send means.
+    :meth:`send_group` sends frames that belong together (a sensor burst, a command group):
+    one ``send`` each on a real bus; on a python-can-remote hub one write for all of them,
+    read back in one go (:class:`RemoteIO`).
     """
 
     def __init__(self, bus: can.BusABC, config: BusConfig):
@@ -170,6 +180,7 @@ class CanPort:
         self.config = config
         self.sent = 0
         self.received = 0
+        self._remote = RemoteIO.of(bus)
 
     def send(self, msg: can.Message, timeout: float | None = 0.0) -> None:
         try:
@@ -178,6 +189,18 @@ class CanPort:
             raise BusError(f"send failed on {self.config.describe()}: {exc!r}") from exc
         self.sent += 1
 
+    def send_group(self, msgs: list[can.Message], timeout: float | None = 0.0) -> None:
+        """Send ``msgs`` in order, back to back (see the class docstring)."""
+        if self._remote is None:
+            for msg in msgs:
+                self.send(msg, timeout)
+            return
+        try:
+            self._remote.send_group(msgs)
+        except TRANSPORT_ERRORS as exc:
+            raise BusError(f"send failed on {self.config.describe()}: {exc!r}") from exc
+        self.sent += len(msgs)
+
     def send_frame(self, can_id: int, data: bytes, timestamp: float = 0.0) -> None:
         self.send(
             can.Message(arbitration_id=can_id, data=data, is_extended_id=True, timestamp=timestamp)
@@ -185,7 +208,10 @@ class CanPort:
 
     def recv(self, timeout: float | None = None) -> can.Message | None:
         try:
-            msg = self.bus.recv(timeout)
+            if self._remote is not None:
+                msg = self._remote.recv(timeout)
+            else:
+                msg = self.bus.recv(timeout)
         except TRANSPORT_ERRORS as exc:
             raise BusError(f"receive failed on {self.config.describe()}: {exc!r}") from exc
         if msg is not None:
@@ -210,6 +236,92 @@ class CanPort:
 
     def __repr__(self) -> str:
         return f"CanPort({self.config.describe()})"
+
+
+class RemoteIO:
+    """Batched I/O on a python-can-remote client connection (same wire protocol, see
+    :mod:`controller.remote_wire`): a group of frames in one ``sendall``; every frame that one
+    ``recv`` returned parsed at once and handed out one by one, so a burst of N frames costs
+    one wake-up and one system call instead of N ``select`` + 3N ``recv``."""
+
+    def __init__(self, bus: can.BusABC) -> None:
+        proto = bus.remote_protocol
+        self._ws = proto._ws
+        self._sock = self._ws.socket
+        # a group is one write: send it now, do not wait for the previous one's ACK (Nagle)
+        self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._reader = remote_wire.FrameReader()
+        self._pending: deque[can.Message] = deque()
+        self._error: BaseException | None = None
+
+    @classmethod
+    def of(cls, bus: can.BusABC) -> RemoteIO | None:
+        """A RemoteIO for a python-can-remote bus speaking the binary protocol, else None."""
+        proto = getattr(bus, "remote_protocol", None)
+        ws = getattr(proto, "_ws", None)
+        if not getattr(proto, "_use_binary", False) or not hasattr(ws, "_send_lock"):
+            return None
+        return cls(bus)
+
+    def send_group(self, msgs: list[can.Message]) -> None:
+        buf = remote_wire.encode_frames(msgs, mask=True)
+        with self._ws._send_lock:
+            if not self._ws.closed:  # as the stock client: nothing is sent after close
+                self._sock.sendall(buf)
+
+    def recv(self, timeout: float | None) -> can.Message | None:
+        pending = self._pending
+        if pending:
+            return pending.popleft()
+        if self._error is not None:
+            raise self._error
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            wait = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not select.select([self._sock], [], [], wait)[0]:
+                return None
+            data = self._sock.recv(remote_wire.RECV_BYTES)
+            if not data:
+                from can_remote.websocket import WebsocketClosed
+
+                raise WebsocketClosed(1006, "Socket closed unexpectedly")
+            for opcode, payload in self._reader.feed(data):
+                self._handle(opcode, payload)
+            if pending:
+                return pending.popleft()
+            if self._error is not None:
+                raise self._error
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def _handle(self, opcode: int, payload: bytes) -> None:
+        """One websocket message, as ``can_remote``'s protocol and websocket treat it."""
+        if self._error is not None:
+            return
+        if opcode == remote_wire.BINARY:
+            msg = remote_wire.message_of_binary(payload)
+            if msg is not None:
+                self._pending.append(msg)
+        elif opcode == remote_wire.TEXT:
+            from can_remote.protocol import RemoteError
+
+            event = json.loads(payload.decode("utf-8"))
+            if isinstance(event, dict) and event.get("type") == "error":
+                self._error = RemoteError(event.get("payload"))
+            elif isinstance(event, dict) and event.get("type") == "message":
+                self._pending.append(can.Message(**event["payload"]))
+        elif opcode == remote_wire.PING:
+            self._ws.send_frame(remote_wire.PONG, payload)
+        elif opcode == remote_wire.CLOSE:
+            from can_remote.websocket import WebsocketClosed
+
+            status, reason = 1000, ""
+            if len(payload) >= 2:
+                (status,) = struct.unpack_from(">H", payload)
+                reason = payload[2:].decode("utf-8", "replace")
+            self._ws.close(status, reason)
+            self._sock.close()
+            self._error = WebsocketClosed(status, reason)
 
 
 def socketcan_available(channel: str = DEFAULT_CHANNEL) -> tuple[bool, str]:

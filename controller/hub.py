@@ -20,14 +20,19 @@ DEFAULT_PORT = 54701
 class Hub:
     """A running hub (background thread). ``url`` is what clients pass as ``-c``."""
 
-    def __init__(self, port: int = 0, channel: str = "ecoshift"):
-        from can_remote.server import RemoteServer
+    def __init__(self, port: int = 0, channel: str = "ecoshift", *, stock: bool = False):
+        if stock:
+            from can_remote.server import RemoteServer
 
-        # interface= (not the CLI's deprecated bustype=) forces every client onto the hub's
-        # virtual bus whatever it asks for.
-        self._server = RemoteServer(
-            host=HOST, port=port, interface="virtual", channel=f"ecoshift-hub-{channel}"
-        )
+            # interface= (not the CLI's deprecated bustype=) forces every client onto the
+            # hub's virtual bus whatever it asks for.
+            self._server = RemoteServer(
+                host=HOST, port=port, interface="virtual", channel=f"ecoshift-hub-{channel}"
+            )
+        else:
+            from controller.hub_relay import RelayServer
+
+            self._server = RelayServer(HOST, port, f"ecoshift-hub-{channel}")
         self.port = self._server.server_address[1]
         self._thread: threading.Thread | None = None
 
@@ -87,11 +92,17 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_PORT,
         help=f"TCP port (default {DEFAULT_PORT}; 0 = any free)",
     )
+    parser.add_argument(
+        "--stock",
+        action="store_true",
+        help="python-can-remote's own server (a virtual bus per client, one write per frame) "
+        "instead of the relay (controller/hub_relay.py); for comparisons",
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log client connections")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
     try:
-        hub = Hub(port=args.port)
+        hub = Hub(port=args.port, stock=args.stock)
     except OSError as exc:
         print(f"ecoshift hub: cannot listen on {HOST}:{args.port}: {exc}", file=sys.stderr)
         return 1

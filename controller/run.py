@@ -249,15 +249,19 @@ class Controller:
     def _send(self, frames) -> None:
         if self.auth is not None:
             frames = self.auth.secure(frames)
-        for can_id, data in frames:
-            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
-            try:
-                self.port.send(msg)
-            except BusError:
-                self.send_failures += 1
-                raise
-            self.sent += 1
-            if self.logger is not None:
+        msgs = [
+            can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
+            for can_id, data in frames
+        ]
+        # one group: on a hub one write for all of them (one wake-up of the plant, not four)
+        try:
+            self.port.send_group(msgs)
+        except BusError:
+            self.send_failures += 1
+            raise
+        self.sent += len(msgs)
+        if self.logger is not None:
+            for msg in msgs:
                 msg.timestamp = time.time()
                 self.logger(msg)
 

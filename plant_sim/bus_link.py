@@ -10,7 +10,8 @@ reads like a real-time recording of the drive.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -58,6 +59,7 @@ class BusLink:
         self.frames_sent = 0
         self.frames_received = 0
         self.frames_logged = 0
+        self._group: list[can.Message] | None = None
 
     def send(self, can_id: int, data: bytes) -> None:
         """Send one 29-bit frame (and log it).
@@ -72,11 +74,31 @@ class BusLink:
             timestamp=self.stamp(),
             is_rx=False,
         )
-        self.port.send(msg, timeout=SEND_TIMEOUT_S)
-        self.frames_sent += 1
+        if self._group is not None:
+            self._group.append(msg)
+        else:
+            self.port.send(msg, timeout=SEND_TIMEOUT_S)
+            self.frames_sent += 1
         if self.writer is not None:
             self.writer.on_message_received(msg)
             self.frames_logged += 1
+
+    @contextmanager
+    def group(self) -> Iterator[None]:
+        """Frames sent inside go out together at the end (``CanPort.send_group``: one write on
+        a hub, one ``send`` each on a real bus), in order; a burst wakes the controller once."""
+        if self._group is not None:  # nested: the outer group sends
+            yield
+            return
+        self._group = []
+        try:
+            yield
+            msgs = self._group
+        finally:
+            self._group = None
+        if msgs:
+            self.port.send_group(msgs, timeout=SEND_TIMEOUT_S)
+            self.frames_sent += len(msgs)
 
     def recv(self, timeout: float | None) -> can.Message | None:
         """Receive one frame (and log it), or ``None`` after ``timeout`` seconds."""

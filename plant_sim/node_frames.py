@@ -99,14 +99,15 @@ class NodeFrames:
         """The period's burst in contract order (``due`` restricts it; CCVS1 last)."""
         eec3 = self._eec3.due(out.time_s)
         ec1 = self._ec1.due(out.time_s)
-        for name in BURST_ORDER:
-            if name == "EEC3" and not eec3:
-                continue
-            if name == "EC1" and not ec1:
-                continue
-            if due is not None and name not in due and name not in ("EEC3", "EC1"):
-                continue
-            self.send_message(name, out)
+        with self.link.group():
+            for name in BURST_ORDER:
+                if name == "EEC3" and not eec3:
+                    continue
+                if name == "EC1" and not ec1:
+                    continue
+                if due is not None and name not in due and name not in ("EEC3", "EC1"):
+                    continue
+                self.send_message(name, out)
 
     def resend_first_burst(self, out: PlantOutputs) -> None:
         """Start-up: the t = 0 burst again (EEC3 and EC1 included), for a late controller."""
