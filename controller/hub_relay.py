@@ -127,19 +127,16 @@ class RelayClient:
     def send_text(self, obj: dict) -> None:
         self.put(rw.ws_frame(rw.TEXT, json.dumps(obj).encode("utf-8"), mask=False))
 
-    def encode(self, msgs: list[tuple[float, can.Message]]) -> bytes:
-        """The frames this client accepts, as one buffer."""
+    def encode(self, frames: list[tuple[int, bool, bytes, bytes]]) -> bytes:
+        """The frames this client accepts, as one buffer (see :meth:`RelayServer.fan_out`)."""
+        accept = self.filter
+        if self.binary:
+            return b"".join(ws for can_id, ext, ws, _p in frames if accept(can_id, ext))
         out = []
-        for stamp, m in msgs:
-            if not self.filter(m.arbitration_id, m.is_extended_id):
-                continue
-            if self.binary:
-                payload = rw.binary_payload(
-                    stamp, m.arbitration_id, m.dlc, rw.flags_of(m), bytes(m.data)
-                )
-                out.append(rw.ws_frame(rw.BINARY, payload, mask=False))
-            else:
-                out.append(rw.ws_frame(rw.TEXT, rw.json_message(m, stamp).encode(), mask=False))
+        for can_id, ext, _ws, payload in frames:
+            if accept(can_id, ext):
+                m = rw.message_of_binary(payload)
+                out.append(rw.ws_frame(rw.TEXT, rw.json_message(m).encode(), mask=False))
         return b"".join(out)
 
     # ------------------------------------------------------------------ in
@@ -176,7 +173,7 @@ class RelayClient:
                 data = self.sock.recv(rw.RECV_BYTES)
                 if not data:
                     break
-                msgs: list[can.Message] = []
+                msgs: list[bytes] = []
                 open_ = True
                 for opcode, payload in self._reader.feed(data):
                     open_ = self._event(opcode, payload, msgs)
@@ -195,17 +192,17 @@ class RelayClient:
                 self._closed = True
                 self._wake.notify()
 
-    def _event(self, opcode: int, payload: bytes, msgs: list[can.Message]) -> bool:
+    def _event(self, opcode: int, payload: bytes, msgs: list[bytes]) -> bool:
+        """One websocket message; CAN frames go to ``msgs`` as binary protocol payloads."""
         if opcode == rw.BINARY:
-            msg = rw.message_of_binary(payload)
-            if msg is not None:
-                msgs.append(msg)
+            if len(payload) >= rw.BINARY_HEADER and payload[0] == rw.BINARY_MESSAGE_TYPE:
+                msgs.append(payload)
         elif opcode == rw.TEXT:
             try:
                 event = json.loads(payload.decode("utf-8"))
                 kind = event["type"]
                 if kind == "message":
-                    msgs.append(can.Message(**event["payload"]))
+                    msgs.append(rw.payload_of(can.Message(**event["payload"])))
                 elif kind == "periodic_start":
                     self._periodic_start(event["payload"])
                 elif kind == "periodic_stop":
@@ -236,7 +233,7 @@ class RelayClient:
             while not stop.wait(period):
                 if duration is not None and rw.now() - t0 > duration:
                     return
-                self.server.fan_out(self, [msg])
+                self.server.fan_out(self, [rw.payload_of(msg)])
 
         threading.Thread(target=loop, name="hub-periodic", daemon=True).start()
 
@@ -307,12 +304,19 @@ class RelayServer(ThreadingMixIn, HTTPServer):
         with self._clients_lock:
             self.clients = [c for c in self.clients if c is not client]
 
-    def fan_out(self, source: RelayClient, msgs: list[can.Message]) -> None:
-        """Every other client (and the source when it asked for its own) gets ``msgs``."""
-        stamped = [(rw.now(), m) for m in msgs]
+    def fan_out(self, source: RelayClient, payloads: list[bytes]) -> None:
+        """Every other client (and the source when it asked for its own) gets the frames, each
+        restamped with the hub's clock (as python-can's virtual bus stamps on send) and framed
+        once for all of them; a client's filters pick its share."""
+        frames = []
+        for p in payloads:
+            stamped = b"\x01" + rw.STAMP.pack(rw.now()) + p[9:]
+            can_id, flags = rw.ID_FLAGS.unpack_from(p, 9)
+            ext = bool(flags & rw.IS_EXTENDED_ID)
+            frames.append((can_id, ext, rw.ws_frame(rw.BINARY, stamped, mask=False), stamped))
         for c in self.clients:  # a copy-on-write list: no lock while writing
             if c is source and not c.own:
                 continue
-            data = c.encode(stamped)
+            data = c.encode(frames)
             if data:
                 c.put(data)

@@ -26,6 +26,12 @@ import can
 #: can_remote.protocol.BINARY_MSG_STRUCT: timestamp, arbitration id, DLC, flags.
 BINARY_STRUCT = struct.Struct(">dIBB")
 BINARY_MESSAGE_TYPE = 1
+#: Bytes before the data in a binary message: type, timestamp, id, DLC, flags.
+BINARY_HEADER = 1 + BINARY_STRUCT.size
+STAMP = struct.Struct(">d")
+#: Arbitration id and flags of a binary message, unpacked at offset 9 (after type and timestamp;
+#: the DLC byte between them is skipped).
+ID_FLAGS = struct.Struct(">I1xB")
 TEXT, BINARY, CLOSE, PING, PONG = 0x1, 0x2, 0x8, 0x9, 0xA
 IS_EXTENDED_ID, IS_REMOTE_FRAME, IS_ERROR_FRAME = 0x1, 0x2, 0x4
 IS_FD, IS_BRS, IS_ESI = 0x8, 0x10, 0x20
@@ -48,6 +54,13 @@ def flags_of(msg: can.Message) -> int:
 def binary_payload(timestamp: float, can_id: int, dlc: int, flags: int, data: bytes) -> bytes:
     """One CAN frame as the protocol's binary message payload."""
     return b"\x01" + BINARY_STRUCT.pack(timestamp, can_id, dlc, flags) + data
+
+
+def payload_of(msg: can.Message) -> bytes:
+    """``msg`` as a binary message payload."""
+    return binary_payload(
+        msg.timestamp, msg.arbitration_id, msg.dlc, flags_of(msg), bytes(msg.data)
+    )
 
 
 def ws_frame(opcode: int, payload: bytes, mask: bool) -> bytes:
@@ -74,16 +87,36 @@ def _xor(data: bytes | bytearray | memoryview, key: bytes) -> bytes:
     return (int.from_bytes(data, "big") ^ int.from_bytes(stream, "big")).to_bytes(n, "big")
 
 
+_HEAD = struct.Struct(">BdIBB")  # type, timestamp, id, DLC, flags
+#: Longest binary payload the fast path frames (classic CAN 23 bytes, CAN FD 79).
+_SHORT = 80
+
+
 def encode_frames(msgs: Iterable[can.Message], mask: bool) -> bytes:
-    """A group of CAN frames as consecutive websocket binary messages, for one ``sendall``."""
-    return b"".join(
-        ws_frame(
-            BINARY,
-            binary_payload(m.timestamp, m.arbitration_id, m.dlc, flags_of(m), bytes(m.data)),
-            mask,
-        )
-        for m in msgs
-    )
+    """A group of CAN frames as consecutive websocket binary messages, for one ``sendall``.
+
+    A client masks every frame (one random key per group: the key only has to be unknown to
+    intermediaries, RFC 6455 section 10.3, and there are none on 127.0.0.1)."""
+    out = bytearray()
+    if mask:
+        key = os.urandom(4)
+        stream = int.from_bytes(key * (_SHORT // 4), "big")
+    for m in msgs:
+        flags = IS_EXTENDED_ID if m.is_extended_id else 0
+        if m.is_remote_frame or m.is_error_frame or m.is_fd:
+            flags = flags_of(m)
+        p = _HEAD.pack(BINARY_MESSAGE_TYPE, m.timestamp, m.arbitration_id, m.dlc, flags) + m.data
+        n = len(p)
+        if n > _SHORT:
+            out += ws_frame(BINARY, bytes(p), mask)
+        elif mask:
+            out += bytes((0x80 | BINARY, 0x80 | n))
+            out += key
+            out += (int.from_bytes(p, "big") ^ (stream >> (8 * (_SHORT - n)))).to_bytes(n, "big")
+        else:
+            out += bytes((0x80 | BINARY, n))
+            out += p
+    return bytes(out)
 
 
 def message_of_binary(payload: bytes | bytearray | memoryview) -> can.Message | None:
@@ -140,6 +173,13 @@ class FrameReader:
         pos, end = 0, len(buf)
         while end - pos >= 2:
             b1, b2 = buf[pos], buf[pos + 1]
+            if b2 < 126:  # the common case: a short unmasked frame (from a server)
+                q = pos + 2 + b2
+                if q > end:
+                    break
+                out.append((b1 & 0x0F, bytes(buf[pos + 2 : q])))
+                pos = q
+                continue
             n, p = b2 & 0x7F, pos + 2
             if n == 126:
                 if end - p < 2:
