@@ -4,6 +4,7 @@
     python bench/plant_can_bench.py --cycle hudds      # shorter
     python bench/plant_can_bench.py --log blf          # also log every frame (.blf)
     python bench/plant_can_bench.py --json out.json    # also write the figures
+    python bench/plant_can_bench.py --stock-hub        # python-can-remote's own server
 
 Runs, in one session, on one ``ecoshift hub`` process (python-can-remote on 127.0.0.1):
 
@@ -50,9 +51,10 @@ def _env() -> dict:
     return {**os.environ, "PYTHONUNBUFFERED": "1", "PYTHONPATH": str(ROOT)}
 
 
-def start_hub() -> tuple[subprocess.Popen, str]:
+def start_hub(stock: bool = False) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "ecoshift.cli", "hub", "--port", "0"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "ecoshift.cli", "hub", "--port", "0"],
+        [*cmd, "--stock"] if stock else cmd,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -108,6 +110,7 @@ def run_real(url: str, args, tmp: Path) -> tuple[dict, str]:
            "--policy", args.policy, "--idle-exit", "2"]  # fmt: skip
     if args.policy != "baseline":
         cmd += ["--runtime", args.runtime]
+    cmd += ["--json", str(tmp / "controller.json")]
     ctl = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                            env=_env())  # fmt: skip
     try:
@@ -118,8 +121,35 @@ def run_real(url: str, args, tmp: Path) -> tuple[dict, str]:
             ctl.kill()
     if ctl.returncode != 0:
         raise SystemExit(f"controller failed ({ctl.returncode}):\n{out}\n{err}")
-    text = profile_summary(prof, doc["bus"]["periods"]) if args.profile else ""
+    text = period_breakdown(doc, json.loads((tmp / "controller.json").read_text()))
+    if args.profile:
+        text += "\n" + profile_summary(prof, doc["bus"]["periods"])
     return doc, text
+
+
+def period_breakdown(plant: dict, ctl: dict) -> str:
+    """Where one lockstep period's wall time goes, from the two nodes' own clocks (no profiler).
+
+    The plant measures its wait (burst sent -> EcoStatus received); the controller measures
+    each cycle (trigger received -> EcoStatus sent) and its CPU in it. The rest of the wait is
+    the trip through the hub both ways, including the controller's receive and decode of the
+    burst (it arrives in one read, before the trigger is handled)."""
+    bus = plant["bus"]
+    n = max(bus["periods"], 1)
+    period = bus["wall_time_s"] / n * 1e3
+    wait = bus["wait_time_s"] / n * 1e3
+    cycle = ctl["latency_us"]["mean"] / 1e3
+    cpu = ctl["cpu_us"]["mean"] / 1e3
+    rows = [
+        ("plant: physics + driver, encode + send burst, trace", period - wait),
+        ("hub both ways + controller receive/decode", wait - cycle),
+        ("controller cycle (trigger -> EcoStatus sent)", cycle),
+        ("  of which the controller's own CPU", cpu),
+        ("period", period),
+    ]
+    lines = ["lockstep period, plant + real controller (mean wall ms per period):"]
+    lines += [f"  {label:<52} {ms:7.3f}" for label, ms in rows]
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -135,6 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         help="real controller's actor runtime for a policy file",
     )  # fmt: skip
     p.add_argument("--profile", action="store_true", help="profile the real controller (cProfile)")
+    p.add_argument(
+        "--stock-hub", action="store_true",
+        help="python-can-remote's own server instead of the hub's relay (before/after)",
+    )  # fmt: skip
     p.add_argument("--no-real", action="store_true", help="skip the real-controller run")
     args = p.parse_args(argv)
 
@@ -144,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     sim_s = anchor.metrics.duration_s
     rows = [("anchor: in process, no bus", sim_s, anchor_wall, anchor.metrics)]
 
-    hub, url = start_hub()
+    hub, url = start_hub(args.stock_hub)
     tmp = Path(tempfile.mkdtemp(prefix="plant_can_bench_"))
     try:
         extra = ["--log", str(tmp / f"alone.{args.log}")] if args.log else []

@@ -317,6 +317,7 @@ class Controller:
             "modes": self.modes,
             "transitions": self.transitions,
             "latency_us": {
+                "mean": float(np.mean(lat)),
                 "p50": float(np.percentile(lat, 50)),
                 "p99": float(np.percentile(lat, 99)),
                 "max": self.latency_max_us,
@@ -326,6 +327,7 @@ class Controller:
                 },
             },
             "cpu_us": {
+                "mean": float(np.mean(cpu)),
                 "p50": float(np.percentile(cpu, 50)),
                 "p99": float(np.percentile(cpu, 99)),
                 "max": self.cpu_max_us,
