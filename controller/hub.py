@@ -1,7 +1,9 @@
-"""``ecoshift hub``: a python-can-remote hub that hosts one virtual CAN bus on 127.0.0.1.
+"""``ecoshift hub``: a python-can-remote compatible hub that hosts one CAN bus on 127.0.0.1.
 
 For machines without kernel CAN. Every client that connects (``-i remote -c ws://127.0.0.1:N/``)
-shares the hub's virtual bus, so separate processes see each other's frames as on a vcan.
+shares the hub's bus, so separate processes see each other's frames as on a vcan. The relay
+(:mod:`controller.hub_relay`) forwards each client's frames to the others directly, one write
+per client per read; ``--stock`` runs python-can-remote's own server (a virtual bus per client).
 The hub binds to 127.0.0.1 only: a CAN bus that commands an engine is never exposed on a
 network interface.
 """

@@ -249,21 +249,16 @@ class Controller:
     def _send(self, frames) -> None:
         if self.auth is not None:
             frames = self.auth.secure(frames)
-        msgs = [
-            can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
-            for can_id, data in frames
-        ]
-        # one group: on a hub one write for all of them (one wake-up of the plant, not four)
-        try:
+        msgs = [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
+        try:  # one group: on a hub one write (the plant wakes once, not four times)
             self.port.send_group(msgs)
         except BusError:
             self.send_failures += 1
             raise
         self.sent += len(msgs)
-        if self.logger is not None:
-            for msg in msgs:
-                msg.timestamp = time.time()
-                self.logger(msg)
+        for msg in msgs if self.logger is not None else ():
+            msg.timestamp = time.time()
+            self.logger(msg)
 
     def _commands(self, cmd: sv.Command, action=None) -> list[tuple[int, bytes]]:
         frames = [self.enc.tsc1(cmd), self.enc.xbr(cmd), self.enc.tc1(cmd)]
