@@ -245,8 +245,14 @@ class RelayClient:
                 return
             self._closed = True
             self._wake.notify()
+            # never blocks (a client that stopped reading must not hold up the hub's stop), and
+            # never cuts into frames still being written: then the bare shutdown says it
+            if not self._outbox and not self._writing:
+                try:
+                    self.sock.send(rw.ws_frame(rw.CLOSE, payload, False), socket.MSG_DONTWAIT)
+                except OSError:
+                    pass
             try:
-                self.sock.sendall(bytes(self._outbox) + rw.ws_frame(rw.CLOSE, payload, False))
                 self.sock.shutdown(socket.SHUT_WR)
             except OSError:
                 pass
@@ -271,6 +277,7 @@ class RelayHandler(ClientRequestHandler):
         self.end_headers()
         self.wfile.flush()
         self.request.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.close_connection = True  # after the websocket, never another HTTP request
         client = RelayClient(self.server, WebSocket(None, protocol, sock=self.request))
         try:
             client.handshake()
@@ -282,7 +289,6 @@ class RelayHandler(ClientRequestHandler):
             client.run()
         finally:
             self.server.remove(client)
-        self.close_connection = True
 
 
 class RelayServer(ThreadingMixIn, HTTPServer):
