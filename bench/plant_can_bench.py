@@ -107,7 +107,7 @@ def run_real(url: str, args, tmp: Path) -> tuple[dict, str]:
     prof = tmp / "controller.prof"
     pre = [sys.executable, "-m", "cProfile", "-o", str(prof)] if args.profile else [sys.executable]
     cmd = [*pre, "-m", "ecoshift.cli", "controller", "-i", "remote", "-c", url,
-           "--policy", args.policy, "--idle-exit", "2"]  # fmt: skip
+           "--policy", args.policy, "--idle-exit", "10"]  # fmt: skip
     if args.policy != "baseline":
         cmd += ["--runtime", args.runtime]
     cmd += ["--json", str(tmp / "controller.json")]
