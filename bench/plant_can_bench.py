@@ -138,13 +138,14 @@ def period_breakdown(plant: dict, ctl: dict) -> str:
     n = max(bus["periods"], 1)
     period = bus["wall_time_s"] / n * 1e3
     wait = bus["wait_time_s"] / n * 1e3
-    cycle = ctl["latency_us"]["mean"] / 1e3
-    cpu = ctl["cpu_us"]["mean"] / 1e3
+    # p50, not the mean: start-up cycles (repeated t = 0 bursts) and stalls skew the mean
+    cycle = ctl["latency_us"]["p50"] / 1e3
+    cpu = ctl["cpu_us"]["p50"] / 1e3
     rows = [
         ("plant: physics + driver, encode + send burst, trace", period - wait),
         ("hub both ways + controller receive/decode", wait - cycle),
-        ("controller cycle (trigger -> EcoStatus sent)", cycle),
-        ("  of which the controller's own CPU", cpu),
+        ("controller cycle (trigger -> EcoStatus sent), p50", cycle),
+        ("  of which the controller's own CPU, p50", cpu),
         ("period", period),
     ]
     lines = ["lockstep period, plant + real controller (mean wall ms per period):"]
