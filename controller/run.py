@@ -304,17 +304,16 @@ class Controller:
     def _send(self, frames) -> None:
         if self.auth is not None:
             frames = self.auth.secure(frames)
-        for can_id, data in frames:
-            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
-            try:
-                self.port.send(msg)
-            except BusError:
-                self.send_failures += 1
-                raise
-            self.sent += 1
-            if self.logger is not None:
-                msg.timestamp = time.time()
-                self.logger(msg)
+        msgs = [can.Message(arbitration_id=i, data=d, is_extended_id=True) for i, d in frames]
+        try:  # one group: on a hub one write (the plant wakes once, not four times)
+            self.port.send_group(msgs)
+        except BusError:
+            self.send_failures += 1
+            raise
+        self.sent += len(msgs)
+        for msg in msgs if self.logger is not None else ():
+            msg.timestamp = time.time()
+            self.logger(msg)
 
     def _commands(self, cmd: sv.Command, action=None) -> list[tuple[int, bytes]]:
         frames = [self.enc.tsc1(cmd), self.enc.xbr(cmd), self.enc.tc1(cmd)]
@@ -369,6 +368,7 @@ class Controller:
             "modes": self.modes,
             "transitions": self.transitions,
             "latency_us": {
+                "mean": float(np.mean(lat)),
                 "p50": float(np.percentile(lat, 50)),
                 "p99": float(np.percentile(lat, 99)),
                 "max": self.latency_max_us,
@@ -378,6 +378,7 @@ class Controller:
                 },
             },
             "cpu_us": {
+                "mean": float(np.mean(cpu)),
                 "p50": float(np.percentile(cpu, 50)),
                 "p99": float(np.percentile(cpu, 99)),
                 "max": self.cpu_max_us,
