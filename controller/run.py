@@ -8,8 +8,10 @@ and sends TSC1, XBR, TC1, the behaviour frames when exploring, and EcoStatus las
 Clock: ages of the inputs are measured on the *control clock*, which advances one control
 period per trigger frame. In lockstep that is simulated time; in real time the plant sends the
 trigger every period on the wall clock, so it tracks wall time. A wall-clock watchdog covers the
-case the clock cannot see, a plant that stops: no trigger for 3 periods → the supervisor gets
-stale inputs and hands back (TSC1 override disabled, TC1 take no action).
+case the clock cannot see, a plant that stops: no trigger for 3 periods (``--watchdog S``) →
+the supervisor gets stale inputs and hands back (TSC1 override disabled, TC1 take no action).
+A lockstep bench on a loaded host may give a longer watchdog: while its plant stalls, simulated
+time stands still, and the plant's own ``--command-timeout`` covers a stalled controller.
 
 Between cycles the last command is repeated at the DBC rates (TSC1 10 ms with a fresh counter,
 XBR 20 ms, TC1 50 ms), as a real engine and gearbox expect; in lockstep the plant applies what
@@ -269,6 +271,8 @@ class Controller:
         self.last_trigger_wall = None
         self.last_frame_wall = time.monotonic()
         self.handbacks_on_watchdog = 0
+        self.watchdog_s = 3 * period_s
+        """Wall time without a trigger before :meth:`watchdog` runs (``--watchdog``)."""
         self.watchdog_at_cycle: deque[int] = deque(maxlen=MAX_TRANSITIONS)
         """``cycles`` at each watchdog hand-back (the latest ones): one at the final count is
         the plant stopping at the end of a drive; one followed by more cycles is a stall."""
@@ -453,7 +457,7 @@ class Controller:
                 since = (
                     None if self.last_trigger_wall is None else now_wall - self.last_trigger_wall
                 )
-                if since is not None and since > 3 * self.period_s and not self.command.is_handback:
+                if since is not None and since > self.watchdog_s and not self.command.is_handback:
                     self.watchdog(since)
                 elif repeat and since is not None and since < 2 * self.period_s:
                     frames = [self.enc.tsc1(self.command)]
@@ -462,7 +466,7 @@ class Controller:
                     if n_repeat % 5 == 0:
                         frames.append(self.enc.tc1(self.command))
                     self._send(frames)
-                elif since is not None and since > 3 * self.period_s and n_repeat % 10 == 0:
+                elif since is not None and since > self.watchdog_s and n_repeat % 10 == 0:
                     self._send(
                         [
                             self.enc.tsc1(self.command),
@@ -536,6 +540,15 @@ def main(argv: list[str] | None = None) -> int:
         "ever came); default: 3 s after the plant goes quiet, waiting for it indefinitely",
     )
     p.add_argument(
+        "--watchdog",
+        type=float,
+        default=None,
+        metavar="S",
+        help="wall time without a trigger frame before the supervisor ages the inputs by it "
+        "and hands back (default: 3 control periods, 0.3 s: a plant that stops). A lockstep "
+        "bench may give more: simulated time stands still while its plant stalls",
+    )
+    p.add_argument(
         "--passive-on-refusal",
         action="store_true",
         help="if the policy file is refused, run PASSIVE (hand-back, no commands) instead of "
@@ -566,6 +579,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.idle_exit is not None and not args.idle_exit > 0:
         p.error(f"--idle-exit {args.idle_exit} must be > 0")
+    if args.watchdog is not None and not args.watchdog > 0:
+        p.error(f"--watchdog {args.watchdog} must be > 0")
     codec = Codec.load(folds={"TSC1": args.tsc1_fold})
     auth = None
     if args.key is not None:
@@ -605,6 +620,8 @@ def main(argv: list[str] | None = None) -> int:
     # write the summary. SIGINT may be ignored when started in the background by a shell.
     signal.signal(signal.SIGTERM, _interrupt)
     ctl = Controller(port, pipeline, codec, policy_id, logger=logger, period_s=period)
+    if args.watchdog is not None:
+        ctl.watchdog_s = args.watchdog
     ctl.check_envelope = args.check_envelope
     ctl.auth = auth
     rc = 0

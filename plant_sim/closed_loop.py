@@ -59,6 +59,11 @@ def _stop(proc: subprocess.Popen) -> None:
             proc.wait(10)
 
 
+LOCKSTEP_WATCHDOG_S = 2.0
+"""The controller's ``--watchdog`` in a lockstep demo: a plant that stalls for less (a loaded
+host) leaves the run as it would be on an idle one; a plant that stops still hands back."""
+
+
 def run_closed_loop(
     interface: str,
     channel: str,
@@ -102,6 +107,8 @@ def run_closed_loop(
         plant_cmd += ["--key", str(key_file)]
     if realtime:
         plant_cmd.append("--realtime")
+    else:  # lockstep: a stalled plant stops simulated time; only a plant that is gone is a fault
+        ctl_cmd += ["--watchdog", str(LOCKSTEP_WATCHDOG_S)]
     if log is not None:
         plant_cmd += ["--log", str(log)]
     t0 = time.monotonic()

@@ -22,7 +22,9 @@ def test_c_runtime_drives_like_onnxruntime_over_the_bus(hub_url, tmp_path):
     runs = {}
     for rt in ("onnxruntime", "c"):
         ctl_json = tmp_path / f"ctl_{rt}.json"
-        ctl = start_controller(hub_url, str(RL_A), ctl_json, "--runtime", rt, "--idle-exit", "2")
+        ctl = start_controller(
+            hub_url, str(RL_A), ctl_json, "--runtime", rt, "--idle-exit", "2", "--watchdog", "2"
+        )
         plant = run_plant(
             hub_url, cycle, tmp_path / f"plant_{rt}.json", "--wait-for-controller", "60"
         )

@@ -32,7 +32,7 @@ def _in_process_baseline(cycle: str) -> dict:
 
 @pytest.mark.slow
 def test_hudds_baseline_over_the_bus_matches_in_process_within_1pct(hub_url, tmp_path):
-    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
+    ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--watchdog", "2")
     plant = run_plant(hub_url, "hudds", tmp_path / "plant.json", "--wait-for-controller", "30")
     bus = metrics(plant)
     out, err = ctl.communicate(timeout=60)

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import can
+import pytest
 from closed_loop_helpers import (
     cli,
     metrics,
@@ -67,7 +68,8 @@ def test_killed_controller_plant_falls_back_and_completes(hub_url, tmp_path):
     assert bus["fallback_periods"] > 200  # then the plant's own baseline took over
 
 
-def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path):
+@pytest.mark.parametrize("watchdog", [None, 1.0], ids=["default", "watchdog-1s"])
+def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path, watchdog):
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     with can.Bus(interface="remote", channel=hub_url) as spy:
         plant = subprocess.Popen(
@@ -89,7 +91,10 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
             text=True,
         )
         wait_until_listening(plant, hub_url)  # --idle-exit counts from the controller start-up
-        ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "8")
+        extra = () if watchdog is None else ("--watchdog", str(watchdog))
+        ctl = start_controller(
+            hub_url, "baseline", tmp_path / "ctl.json", "--idle-exit", "8", *extra
+        )
         codec = Codec.load()
         tsc1_id = codec["TSC1"].frame_id
         t_end = time.monotonic() + 30
@@ -111,8 +116,10 @@ def test_stopped_plant_controller_hands_back_within_one_cycle(hub_url, tmp_path)
                 break
     out, err = ctl.communicate(timeout=30)
     assert handback_at is not None, out + err
-    # stale after 3 periods (0.3 s), handed back on the next control tick: < 0.3 s + one period
-    assert handback_at < 0.3 + 0.1 + 0.1
+    # stale after the watchdog (default 3 periods, 0.3 s), handed back on the next control
+    # tick: within the watchdog + one period (+ one for the spy), never before the watchdog
+    limit = 0.3 if watchdog is None else watchdog
+    assert (limit - 0.1 if watchdog else 0.0) < handback_at < limit + 0.1 + 0.1
     assert ctl.returncode == 0
 
 
