@@ -23,7 +23,7 @@ def test_c_runtime_drives_like_onnxruntime_over_the_bus(hub_url, tmp_path):
     for rt in ("onnxruntime", "c"):
         ctl_json = tmp_path / f"ctl_{rt}.json"
         ctl = start_controller(
-            hub_url, str(RL_A), ctl_json, "--runtime", rt, "--idle-exit", "2", "--watchdog", "2"
+            hub_url, str(RL_A), ctl_json, "--runtime", rt, "--idle-exit", "4", "--watchdog", "2"
         )
         plant = run_plant(
             hub_url, cycle, tmp_path / f"plant_{rt}.json", "--wait-for-controller", "60"
