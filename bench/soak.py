@@ -58,15 +58,19 @@ class Spy(threading.Thread):
         self.url = url
         self.frames = 0
         self.cycle_ms: list[float] = []
+        self.unanswered = 0
+        """Triggers the next trigger overtook before any EcoStatus came (a missed deadline in
+        real time; impossible in lockstep, where the plant waits for the answer)."""
         self._t_trigger: float | None = None
         self._halt = threading.Event()
         self.ready = threading.Event()
         self.announced = threading.Event()
 
-    def take(self) -> tuple[int, list[float]]:
-        n, c = self.frames, self.cycle_ms
-        self.frames, self.cycle_ms = 0, []
-        return n, c
+    def take(self) -> tuple[int, list[float], int]:
+        n, c, u = self.frames, self.cycle_ms, self.unanswered
+        self.frames, self.cycle_ms, self.unanswered = 0, [], 0
+        self._t_trigger = None
+        return n, c, u
 
     def run(self) -> None:
         with can.Bus(interface="remote", channel=self.url) as bus:
@@ -81,6 +85,8 @@ class Spy(threading.Thread):
                 if m.arbitration_id == self.status:
                     self.announced.set()
                 if m.arbitration_id == self.trigger:
+                    if self._t_trigger is not None:
+                        self.unanswered += 1
                     self._t_trigger = now
                 elif m.arbitration_id == self.status and self._t_trigger is not None:
                     self.cycle_ms.append((now - self._t_trigger) * 1e3)
@@ -119,6 +125,100 @@ def run_plant(url: str, cycle: str, out: Path, realtime: bool) -> dict:
     }
 
 
+PERIOD_MS = 100.0
+RSS_FLAT_MB = 2.0
+"""RSS may differ by this much between the first and the last lockstep run: allocator noise,
+not growth (the list-based latency record grew 3.2 MB a drive)."""
+
+
+def table(rows: list[dict]) -> str:
+    """The per-run Markdown table (docs/reliability.md)."""
+    lines = [
+        "| run | completed | wall s | MPG | plant frames sent / on hub | sent + received / in log "
+        "| cycle ms p50 / p99 / max | answers > 100 ms / unanswered | late ticks "
+        "| RSS MB | FDs | threads |",
+        "|" + "---|" * 12,
+    ]
+    first = rows[0]
+    lines.append(
+        f"| controller up, before run 1 | | | | | | | | | {first['rss_mb']:.1f} | {first['fds']} "
+        f"| {first['threads']} |"
+    )
+    for r in rows[1:]:
+        rt = "real" in r["run"]
+        lines.append(
+            f"| {r['run']} | {'yes' if r['completed'] else 'NO'} | {r['wall_s']:.0f} "
+            f"| {r['mpg']:.2f} "
+            f"| {r['plant_sent']} / {r['spy_frames']} | {r['plant_frames']} / {r['log_frames']} "
+            f"| {r['cycle_ms_p50']:.2f} / {r['cycle_ms_p99']:.2f} / {r['cycle_ms_max']:.1f} "
+            f"| {r.get('over_period', 0)} / {r.get('unanswered', 0)} "
+            f"| {r['late_ticks'] if rt else '—'} | {r['rss_mb']:.1f} "
+            f"| {r['fds']} | {r['threads']} |"
+        )
+    return "\n".join(lines)
+
+
+def judge(rows: list[dict], planned: int) -> list[tuple[bool, str]]:
+    """One (passed, line) per criterion, per run where it is per run."""
+    runs = rows[1:]
+    lock = [r for r in runs if "lockstep" in r["run"]]
+    out = [(len(runs) == planned, f"runs: {len(runs)} of {planned} ran")]
+    for r in runs:
+        out.append(
+            (bool(r["completed"]) and r["exit"] == 0, f"{r['run']}: completed, exit {r['exit']}")
+        )
+        hub_ok = r["spy_frames"] == r["plant_sent"]
+        log_ok = r["plant_frames"] == r["log_frames"] == r["plant_logged"]
+        out.append(
+            (
+                hub_ok and log_ok,
+                f"{r['run']}: frames lost 0 (plant sent {r['plant_sent']}, on hub "
+                f"{r['spy_frames']}; sent + received {r['plant_frames']}, logged "
+                f"{r['plant_logged']}, read back {r['log_frames']})",
+            )
+        )
+        if "real" in r["run"]:
+            over, un = r.get("over_period", 0), r.get("unanswered", 0)
+            out.append(
+                (
+                    r["late_ticks"] == 0 and over == 0 and un == 0,
+                    f"{r['run']}: deadline misses 0 (plant ticks > 10 ms late {r['late_ticks']}, "
+                    f"max lateness {r['max_lateness_ms']:.1f} ms; controller answers > "
+                    f"{PERIOD_MS:.0f} ms {over}, triggers unanswered {un})",
+                )
+            )
+    if len(lock) >= 2:
+        a, b = lock[0], lock[-1]
+        rss = np.array([r["rss_mb"] for r in lock])
+        slope = float(np.polyfit(np.arange(len(rss)), rss, 1)[0])
+        out.append(
+            (
+                b["rss_mb"] - a["rss_mb"] <= RSS_FLAT_MB,
+                f"RSS flat: {a['rss_mb']:.1f} MB after lockstep run 1, {b['rss_mb']:.1f} MB after "
+                f"run {len(lock)} ({b['rss_mb'] - a['rss_mb']:+.1f} MB, fit {slope:+.2f} MB/run; "
+                f"limit {RSS_FLAT_MB:g} MB)",
+            )
+        )
+        for key in ("fds", "threads"):
+            vals = sorted({r[key] for r in lock})
+            out.append((len(vals) == 1, f"{key} flat: {vals} over {len(lock)} lockstep runs"))
+    else:
+        out.append((False, "growth: fewer than 2 lockstep runs, not judged"))
+    return out
+
+
+def report(rows: list[dict], planned: int, out: Path) -> int:
+    """Write table.md and verdicts.txt; print them; 1 if any criterion failed."""
+    t = table(rows)
+    verdicts = judge(rows, planned)
+    text = "\n".join(f"{'PASS' if ok else 'FAIL'}: {line}" for ok, line in verdicts)
+    (out / "table.md").write_text(t + "\n")
+    (out / "verdicts.txt").write_text(text + "\n")
+    print(t)
+    print(text)
+    return 0 if all(ok for ok, _ in verdicts) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
@@ -126,7 +226,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--realtime-cycle", default="hudds", help="'' to skip the real-time run")
     ap.add_argument("--policy", default="baseline")
     ap.add_argument("--out", type=Path, default=Path("runs/soak"))
+    ap.add_argument("--report", action="store_true", help="judge OUT/soak.json again, run nothing")
     args = ap.parse_args(argv)
+    planned = args.runs + bool(args.realtime_cycle)
+    if args.report:
+        return report(json.loads((args.out / "soak.json").read_text()), planned, args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     hub = HubProcess().start()
     spy = Spy(hub.url)
@@ -151,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
             spy.take()
             r = run_plant(hub.url, cycle, args.out / f"run{i}.json", rt)
             time.sleep(0.5)  # the last frames in flight reach the spy
-            n, cyc = spy.take()
+            n, cyc, unanswered = spy.take()
             c = np.asarray(cyc) if cyc else np.zeros(1)
             row = {
                 "run": f"{i + 1} {cycle} {'real time' if rt else 'lockstep'}",
@@ -160,6 +264,8 @@ def main(argv: list[str] | None = None) -> int:
                 "cycle_ms_p50": float(np.percentile(c, 50)),
                 "cycle_ms_p99": float(np.percentile(c, 99)),
                 "cycle_ms_max": float(c.max()),
+                "over_period": int((c > PERIOD_MS).sum()) if cyc else 0,
+                "unanswered": unanswered,
                 **proc_stats(ctl.pid),
             }
             rows.append(row)
@@ -173,48 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         ctl_out.close()
         spy.stop()
         hub.stop()
-    runs = [r for r in rows if r["run"] != "start"]
-    lines = [
-        "| run | completed | MPG | plant frames sent / on hub | sent + received / in log "
-        "| cycle ms p50 / p99 / max "
-        "| late ticks | RSS MB | FDs | threads |",
-        "|" + "---|" * 10,
-    ]
-    first = rows[0]
-    lines.append(
-        f"| controller up, before run 1 | | | | | | | {first['rss_mb']:.1f} | {first['fds']} "
-        f"| {first['threads']} |"
-    )
-    for r in runs:
-        lines.append(
-            f"| {r['run']} | {'yes' if r['completed'] else 'NO'} | {r['mpg']:.2f} "
-            f"| {r['plant_sent']} / {r['spy_frames']} | {r['plant_frames']} / {r['log_frames']} "
-            f"| {r['cycle_ms_p50']:.2f} / {r['cycle_ms_p99']:.2f} / {r['cycle_ms_max']:.1f} "
-            f"| {r['late_ticks'] if 'real' in r['run'] else '—'} | {r['rss_mb']:.1f} "
-            f"| {r['fds']} | {r['threads']} |"
-        )
-    table = "\n".join(lines)
-    (args.out / "table.md").write_text(table + "\n")
-    print(table)
-    bad = []
-    lock = [r for r in runs if "lockstep" in r["run"]]
-    if len(runs) < len(plan):
-        bad.append(f"only {len(runs)} of {len(plan)} runs")
-    if lock and lock[-1]["rss_mb"] - lock[0]["rss_mb"] > 5:
-        bad.append(f"RSS grew {lock[-1]['rss_mb'] - lock[0]['rss_mb']:.1f} MB")
-    for key in ("fds", "threads"):
-        if lock and lock[-1][key] != lock[0][key]:
-            bad.append(f"{key} {lock[0][key]} -> {lock[-1][key]}")
-    for r in runs:
-        if not r["completed"]:
-            bad.append(f"{r['run']}: not completed")
-        if r["spy_frames"] != r["plant_sent"] or r["plant_frames"] != r["log_frames"]:
-            bad.append(f"{r['run']}: frames lost between plant, hub and log")
-        if "real" in r["run"] and r["late_ticks"]:
-            bad.append(f"{r['run']}: {r['late_ticks']} late ticks")
-    for b in bad:
-        print(f"FAILED: {b}", file=sys.stderr)
-    return 1 if bad else 0
+    return report(rows, planned, args.out)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,6 @@ import math
 import signal
 import sys
 import time
-from collections import deque
 from pathlib import Path
 
 import can
@@ -65,6 +64,34 @@ LATENCY_BINS_US = (50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000)
 #: days keeps constant memory (the soak found ~1.6 MB per ftp_hudds drive with a list); the
 #: histogram and the maxima cover every cycle.
 LATENCY_WINDOW = 100_000
+
+
+class Window:
+    """The last ``n`` floats, in one array allocated (and its pages touched) up front.
+
+    Why not ``deque(maxlen=n)``: a deque of Python floats grows by ~32 B a sample until it is
+    full (3.2 MB at 10⁵, i.e. over the first 3.5 ftp_hudds drives), which a soak cannot tell from
+    a leak; this costs its 0.8 MB at start-up and never grows."""
+
+    def __init__(self, n: int):
+        self._a = np.full(n, np.nan)
+        self._i = 0
+        self._full = False
+
+    def append(self, x: float) -> None:
+        self._a[self._i] = x
+        self._i += 1
+        if self._i == len(self._a):
+            self._i, self._full = 0, True
+
+    def __len__(self) -> int:
+        return len(self._a) if self._full else self._i
+
+    def values(self) -> np.ndarray:
+        """The samples held (order does not matter for percentiles)."""
+        return self._a if self._full else self._a[: self._i]
+
+
 #: The summary keeps the first this many mode transitions (the count is in ``modes``).
 MAX_TRANSITIONS = 200
 _STATUS = {
@@ -206,11 +233,11 @@ class Controller:
         self.logger = logger
         self.period_s = period_s
         self.cycles = 0
-        self.latencies_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.latencies_us = Window(LATENCY_WINDOW)
         self.latency_counts = [0] * (len(LATENCY_BINS_US) + 1)
         self.latency_max_us = 0.0
         self.cpu_max_us = 0.0
-        self.cpu_us: deque[float] = deque(maxlen=LATENCY_WINDOW)
+        self.cpu_us = Window(LATENCY_WINDOW)
         """CPU time this thread spent on each cycle (pipeline and sends): the wall latency minus
         this is time the OS gave to other processes (on a shared HIL host, not the controller's
         own cost)."""
@@ -303,8 +330,8 @@ class Controller:
         self._send(self._commands(self.command))
 
     def summary(self) -> dict:
-        lat = np.asarray(self.latencies_us) if self.latencies_us else np.zeros(1)
-        cpu = np.asarray(self.cpu_us) if self.cpu_us else np.zeros(1)
+        lat = self.latencies_us.values() if len(self.latencies_us) else np.zeros(1)
+        cpu = self.cpu_us.values() if len(self.cpu_us) else np.zeros(1)
         counts = self.latency_counts
         st = self.pipeline.state.stats
         return {
