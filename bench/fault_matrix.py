@@ -69,6 +69,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--key", type=Path, help="command authentication key (default: a new one)")
     p.add_argument("--no-auth", action="store_true", help="commands unauthenticated (no EcoAuth)")
+    p.add_argument(
+        "--command-timeout",
+        type=float,
+        default=0.1,
+        help="the plant's lockstep wait for EcoStatus (s; default %(default)s): a lost "
+        "EcoStatus costs this much wall time, an answer later than this is a lost command",
+    )
+    p.add_argument(
+        "--eco-repress-after",
+        type=float,
+        default=5.0,
+        help="driver re-presses the eco switch this long (sim s) after its lamp went out; "
+        "0: never (one press at 1.5 s) (default %(default)s)",
+    )
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.cycle == "short60":
@@ -82,7 +96,14 @@ def main(argv: list[str] | None = None) -> int:
         key = args.out / "bus.key"
         if not key.exists():
             write_key_file(key)
-    cfg = MatrixConfig(cycle=args.cycle, policy=args.policy, seed=args.seed, key_file=key)
+    cfg = MatrixConfig(
+        cycle=args.cycle,
+        policy=args.policy,
+        seed=args.seed,
+        key_file=key,
+        command_timeout_s=args.command_timeout,
+        eco_repress_after_s=args.eco_repress_after or None,
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.monotonic()
@@ -103,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     cmd = "python bench/fault_matrix.py " + " ".join(argv if argv is not None else sys.argv[1:])
     (args.out / "table.md").write_text(
         f"Cycle {args.cycle}, policy {args.policy}, seed {args.seed}, "
+        f"plant command timeout {args.command_timeout:g} s, eco re-press "
+        f"{f'{args.eco_repress_after:g} s' if args.eco_repress_after else 'off'}, "
         f"commands {'authenticated' if key else 'NOT authenticated'}, "
         f"{time.monotonic() - t0:.0f} s wall.\n`{cmd}`\n\n{table}\n"
     )

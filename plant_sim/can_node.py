@@ -153,6 +153,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="sim time when the driver switches eco-assist on (default: %(default)s s)",
     )
     p.add_argument(
+        "--eco-repress-after",
+        type=float,
+        metavar="S",
+        help="driver behaviour: press the eco switch again once its lamp (EcoStatus ACTIVE) has "
+        "been out S s of sim time, e.g. after a hand-back (default: press once, never again)",
+    )
+    p.add_argument(
         "--eco-switch-off", action="store_true", help="keep the eco-assist switch off all run"
     )
     p.add_argument(
@@ -216,6 +223,7 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             randomize_lead=args.randomize_lead,
             eco_enable_after_s=None if args.eco_switch_off else args.eco_enable_after,
+            eco_repress_after_s=args.eco_repress_after,
             max_periods=args.max_periods,
             tsc1_fold=args.tsc1_fold,
         )

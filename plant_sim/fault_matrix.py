@@ -35,6 +35,9 @@ from pathlib import Path
 import can
 
 ACTIVE = 1  # EcoStatus.EcoMode raw value (controller.supervisor.Mode.ACTIVE)
+#: A hand-back counts for a burst when it comes within the burst and this many wall seconds
+#: after it (a plant kill: after the kill); still ACTIVE then: the fault was ridden out.
+RIDE_OUT_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,8 @@ class RowResult:
     wall_s: float
     fallback_periods: int | None = None
     """Plant periods on its own baseline (no fresh command: controller gone or handed back)."""
+    eco_presses: int | None = None
+    """The driver's re-presses of the eco switch (the last plant's)."""
     faults: dict = field(default_factory=dict)
     plant_rejected: dict = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
@@ -204,6 +209,11 @@ class MatrixConfig:
     plant_timeout_s: float = 1800.0
     key_file: Path | None = None
     """Authenticate commands (``--key`` on both nodes, controller.secoc)."""
+    eco_repress_after_s: float | None = 5.0
+    """Driver behaviour (``ecoshift plant --eco-repress-after``): the plant's driver presses
+    the eco switch again 5 s after its lamp went out, so the rows after a fault's first
+    hand-back show how much ACTIVE time and fuel the fault costs, not just that the supervisor
+    waits for the driver (its re-entry rule is unchanged). None: one press, at 1.5 s."""
     extra_plant: tuple[str, ...] = ()
     extra_controller: tuple[str, ...] = ()
 
@@ -233,6 +243,10 @@ class RowRun:
         f = (self.dir / name).open("w")
         self._files.append(f)
         return f
+
+    def _repress_args(self) -> tuple[str, ...]:
+        r = self.cfg.eco_repress_after_s
+        return () if r is None else ("--eco-repress-after", f"{r:g}")
 
     def _key_args(self) -> tuple[str, ...]:
         return ("--key", str(self.cfg.key_file)) if self.cfg.key_file else ()
@@ -296,6 +310,7 @@ class RowRun:
                     str(self.cfg.command_timeout_s),
                     "--no-progress",
                     *self._key_args(),
+                    *self._repress_args(),
                     *self.cfg.extra_plant,
                 ),
                 stdout=self._out(f"plant{k}.out"),
@@ -398,11 +413,21 @@ class RowRun:
                     self.notes.append(
                         f"controller {k} (exit {c.returncode}) wrote no summary: {tail}"
                     )
+        if len(self.controllers) > 1:  # did the restarted one take part?
+            for k in range(len(self.controllers)):
+                f = self.dir / f"ctl{k}.json"
+                if f.exists():
+                    c = json.loads(f.read_text())
+                    n_active = c["modes"].get("ACTIVE", 0)
+                    self.notes.append(f"controller {k}: {c['cycles']} cycles, {n_active} ACTIVE")
         envelope = sum(c.get("envelope", {}).get("violations", 0) for c in ctls)
         fb = self.dir / "faultbus.json"
         relay = json.loads(fb.read_text()) if fb.exists() else {}
         # a killed controller or a restarted hub: the plant's command timeout is the hand-back
-        onsets = list(self.onsets_wall) if self.row.event == "restart_plant" else []
+        # (onset, window): a hand-back later than the window is not this fault's
+        onsets = (
+            [(t, RIDE_OUT_S) for t in self.onsets_wall] if self.row.event == "restart_plant" else []
+        )
         t0 = relay.get("t0_wall")
         if t0 is not None:
             from plant_sim.fault_plan import parse_fault_spec
@@ -411,7 +436,8 @@ class RowRun:
                 f = parse_fault_spec(spec, {n: c.frame_id for n, c in codec.messages.items()})
                 # bursts while the drive ran (the relay idles on after the plant is done)
                 until = (self.plant_done_wall or time.time()) - t0
-                onsets += [t0 + t for t in f.onsets(until_s=until)]
+                window = (f.duration_ms or 0.0) / 1e3 + RIDE_OUT_S
+                onsets += [(t0 + t, window) for t in f.onsets(until_s=until)]
         modes = self._status_modes(codec)
         # ACTIVE share of the control cycles (the summaries' per-cycle modes); a killed
         # controller writes no summary: its cycles are its EcoStatus frames seen on the bus
@@ -446,6 +472,7 @@ class RowRun:
             faults=faults,
             plant_rejected=p["bus"]["rejected"] if p else {},
             fallback_periods=p["bus"]["fallback_periods"] if p else None,
+            eco_presses=p["bus"].get("eco_presses") if p else None,
             notes=self.notes,
         )
 
@@ -484,18 +511,23 @@ class RowRun:
         return bad
 
 
-def handback_latencies(modes: list[tuple[float, int]], onsets: list[float]) -> list[float]:
+def handback_latencies(
+    modes: list[tuple[float, int]], onsets: list[tuple[float, float]]
+) -> list[float]:
     """ms from each onset at which the controller was ACTIVE to its next non-ACTIVE EcoStatus.
 
-    Onsets where the controller was not ACTIVE (already handed back) are skipped; an onset
-    after which it never left ACTIVE gives ``inf`` (it rode the fault out)."""
+    ``onsets``: (wall time, window s). Onsets where the controller was not ACTIVE (already
+    handed back) are skipped; an onset after which it stayed ACTIVE for the whole window (the
+    burst and ``RIDE_OUT_S`` after it) gives ``inf``: it rode the fault out, and a later
+    hand-back (the drive's end, another fault) is not this one's."""
     out = []
-    for t in onsets:
+    for t, window in onsets:
         before = [m for ts, m in modes if ts <= t]
         if not before or before[-1] != ACTIVE:
             continue
         after = next((ts for ts, m in modes if ts > t and m != ACTIVE), None)
-        out.append(float("inf") if after is None else (after - t) * 1e3)
+        late = after is None or after - t > window
+        out.append(float("inf") if late else (after - t) * 1e3)
     return out
 
 
@@ -547,10 +579,10 @@ def standard_rows(onset_ms: int = 10000, every_ms: int = 20000) -> list[Row]:
 def format_table(results: list[RowResult], ref: RowResult | None) -> str:
     head = (
         "| row | completed | collisions | out of envelope | corrupted accepted | hand-backs "
-        "| hand-back after onset ms (median/max, n) | plant fallback periods | ACTIVE "
-        "| MPG | Δ MPG | RMSE | Δ RMSE |"
+        "| hand-back after onset ms (median/max, n) | plant fallback periods | re-presses "
+        "| ACTIVE | MPG | Δ MPG | RMSE | Δ RMSE |"
     )
-    lines = [head, "|" + "---|" * 13]
+    lines = [head, "|" + "---|" * 14]
     for r in results:
         finite = sorted(x for x in r.handback_ms if x != float("inf"))
         rode = len(r.handback_ms) - len(finite)
@@ -568,7 +600,7 @@ def format_table(results: list[RowResult], ref: RowResult | None) -> str:
         lines.append(
             f"| {r.name} | {'yes' if r.completed else 'NO'} | {r.collisions} "
             f"| {r.out_of_envelope} | {r.corrupted_accepted} | {r.handbacks} | {hb} "
-            f"| {r.fallback_periods} "
+            f"| {r.fallback_periods} | {r.eco_presses} "
             f"| {r.active_frac * 100:.1f} % | {r.mpg if r.mpg is None else f'{r.mpg:.2f}'} | {dm} "
             f"| {r.accel_rmse if r.accel_rmse is None else f'{r.accel_rmse:.3f}'} | {dr} |"
         )

@@ -14,6 +14,7 @@ import time
 
 from controller.codec import Codec, Decoded
 from plant_sim.bus_link import BusLink
+from plant_sim.eco_switch import EcoSwitchDriver
 from plant_sim.frames import (
     BURST_ORDER,
     CONTROLLER_ADDRESS,
@@ -42,7 +43,7 @@ class NodeFrames:
         encoder: SensorEncoder,
         link: BusLink,
         stats: NodeStats,
-        eco_enable_after_s: float | None,
+        eco: EcoSwitchDriver,
         verifier=None,
     ) -> None:
         self.codec = codec
@@ -51,7 +52,8 @@ class NodeFrames:
         self.encoder = encoder
         self.link = link
         self.stats = stats
-        self.eco_enable_after_s = eco_enable_after_s
+        self.eco = eco
+        """The driver's hand on the eco switch: the EcoSwitches position per sim time."""
         self._ids = encoder.frame_ids
         self._timeouts_s = {
             n: (codec[n].layout.timeout_ms or 3 * (codec[n].layout.cycle_time_ms or 100)) / 1000.0
@@ -82,8 +84,8 @@ class NodeFrames:
             self.friction_nm = enc.friction_nm_of_pct(self._friction_pct)
             data = enc.eec3(self._friction_pct)
         elif name == "EcoSwitches":
-            after = self.eco_enable_after_s
-            data = enc.eco_switches(after is not None and out.time_s + 1e-9 >= after)
+            data = enc.eco_switches(self.eco.switch(out.time_s))
+            self.stats.eco_presses = self.eco.presses
         elif name == "EC1":
             for can_id, frame in enc.ec1_frames():
                 self.link.send(can_id, frame)

@@ -20,6 +20,7 @@ from controller.codec import Codec
 from controller.j1939 import FOLDS
 from plant_sim.bus_link import BusLink
 from plant_sim.cycles import Cycle
+from plant_sim.eco_switch import EcoSwitchDriver
 from plant_sim.frames import BURST_ORDER, TRIGGER_MESSAGE, SensorEncoder
 from plant_sim.metrics import operating_points
 from plant_sim.node_frames import NodeFrames
@@ -68,6 +69,9 @@ class NodeConfig:
     eco_enable_after_s: float | None = 1.5
     """Sim time at which the driver switches eco-assist on (EcoSwitches); None: never. The
     supervisor wants a rising edge after a healthy start, hence not at t = 0."""
+    eco_repress_after_s: float | None = None
+    """Driver behaviour: press the eco switch again once its lamp (EcoStatus ACTIVE) has been
+    out this long in sim time (``plant_sim.eco_switch``); None: press once, never again."""
     max_periods: int | None = None
     """Stop after this many control periods (None: the whole cycle)."""
     tsc1_fold: str = "da2018"
@@ -91,6 +95,11 @@ class NodeConfig:
         if self.eco_enable_after_s is not None and not self.eco_enable_after_s >= 0:
             raise NodeConfigError(
                 f"eco_enable_after_s must be >= 0 or None, got {self.eco_enable_after_s!r}"
+            )
+        if self.eco_repress_after_s is not None and not self.eco_repress_after_s > 0.3:
+            raise NodeConfigError(
+                f"eco_repress_after_s must be > 0.3 s (one press) or None, "
+                f"got {self.eco_repress_after_s!r}"
             )
         if self.max_periods is not None and self.max_periods < 1:
             raise NodeConfigError(f"max_periods must be >= 1, got {self.max_periods!r}")
@@ -137,8 +146,9 @@ class PlantNode:
             restamp_received=not cfg.realtime,
         )
         self.stats = NodeStats(clock=cfg.clock)
+        self.eco = EcoSwitchDriver(cfg.eco_enable_after_s, cfg.eco_repress_after_s)
         self.frames = NodeFrames(
-            self.codec, self.encoder, self.link, self.stats, cfg.eco_enable_after_s, verifier
+            self.codec, self.encoder, self.link, self.stats, self.eco, verifier
         )
         self.progress = progress
         self._k = 0
@@ -182,6 +192,7 @@ class PlantNode:
         st = self.stats
         st.status_frames += 1
         value = d["EcoMode"]
+        self.eco.lamp(value is not None and self._mode_names.get(int(value)) == "Active")
         st.status_modes[
             "NotAvailable" if value is None else self._mode_names.get(int(value), str(value))
         ] += 1

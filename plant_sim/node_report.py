@@ -73,6 +73,8 @@ class NodeStats:
     wait_time_s: float = 0.0
     late_ticks: int = 0
     max_lateness_s: float = 0.0
+    eco_presses: int = 0
+    """The driver's re-presses of the eco switch (``NodeConfig.eco_repress_after_s``)."""
     wall_time_s: float = 0.0
     sim_time_s: float = 0.0
 
@@ -108,6 +110,7 @@ class NodeStats:
             "startup_wait_s": self.startup_wait_s,
             "wait_time_s": self.wait_time_s,
             "late_ticks": self.late_ticks,
+            "eco_presses": self.eco_presses,
             "max_lateness_s": self.max_lateness_s,
             "wall_time_s": self.wall_time_s,
             "sim_time_s": self.sim_time_s,
@@ -173,7 +176,6 @@ def format_summary(result: NodeResult) -> str:
     # this table after the run (start-up stays short). No circle: evaluate never imports us.
     from plant_sim.evaluate import format_table
     from plant_sim.rollout import RunResult
-
 
     run = RunResult(
         cycle=result.cycle,

@@ -21,7 +21,9 @@ ROWS = [
     Row("fault-free"),
     Row("drop 0.01", ("drop:p=0.01",)),
     Row("bitflip 0.05 (commands)", (f"bitflip:p=0.05,ids={CMDS}",)),
-    Row("outage 300 ms", ("outage:duration_ms=300,every_ms=20000,start_ms=3000",)),
+    # a burst every 4 s of wall time: however slowly a loaded host starts the controller, some
+    # bursts find it ACTIVE (the driver re-presses the eco switch after each hand-back)
+    Row("outage 300 ms", ("outage:duration_ms=300,every_ms=4000,start_ms=3000",)),
     Row("controller killed + restarted", event="kill_controller", event_after_periods=100),
 ]
 
@@ -32,6 +34,10 @@ def test_short_fault_matrix(tmp_path):
         cycle=str(write_short_cycle(tmp_path / "short.csv")),
         key_file=write_key_file(tmp_path / "bus.key"),
         plant_timeout_s=240,
+        # an answer later than the plant's wait is a lost command (a hand-back, 0 % ACTIVE
+        # after it without a re-press): 0.3 s, not the bench's 0.1 s, so a loaded CI host's
+        # slow answers are not a fault; only lost frames cost the wait
+        command_timeout_s=0.3,
     )
     results = {r.name: run_row(r, cfg, tmp_path / f"row{i}") for i, r in enumerate(ROWS)}
     table = format_table(list(results.values()), results["fault-free"])
@@ -49,8 +55,10 @@ def test_short_fault_matrix(tmp_path):
     assert not flips.faults["a2b"]  # ... and only the controller's
     assert results["drop 0.01"].faults["a2b"]["drop"] > 20
     out = results["outage 300 ms"]
-    assert out.onsets >= 1 and len(out.handback_ms) >= 1  # ACTIVE at the first burst ...
-    assert math.isfinite(out.handback_ms[0]) and out.handback_ms[0] < 1000, table  # handed back
+    assert out.onsets >= 1 and len(out.handback_ms) >= 1, table  # ACTIVE at some burst ...
+    assert all(math.isfinite(ms) for ms in out.handback_ms), table  # ... handed back at each
+    assert out.handback_ms[0] < 1000, table  # the first within a second of wall time
+    assert out.eco_presses > 0  # the driver re-pressed: ACTIVE again after a hand-back
     killed = results["controller killed + restarted"]
     assert killed.fallback_periods > 0  # the plant's own baseline took over
     for r in results.values():  # every row drove the same cycle to a comparable result
