@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -83,6 +84,12 @@ def main(argv: list[str] | None = None) -> int:
         help="driver re-presses the eco switch this long (sim s) after its lamp went out; "
         "0: never (one press at 1.5 s) (default %(default)s)",
     )
+    p.add_argument(
+        "--before-row",
+        metavar="SHELL",
+        help="a shell command run (and waited for) before each row, e.g. to hold the matrix "
+        "while another timing-sensitive run uses the host",
+    )
     args = p.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.cycle == "short60":
@@ -108,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     t0 = time.monotonic()
     for row in tqdm(rows, desc="fault matrix", unit="row"):
+        if args.before_row:
+            subprocess.run(args.before_row, shell=True, check=False)
         slug = re.sub(r"[^a-z0-9]+", "_", row.name.lower()).strip("_")
         r = run_row(row, cfg, args.out / slug)
         results.append(r)
