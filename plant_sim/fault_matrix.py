@@ -28,6 +28,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -89,12 +90,19 @@ def _env() -> dict:
 
 
 class HubProcess:
-    """``ecoshift hub`` on a port (0 = any free; a restart reuses the first port)."""
+    """``ecoshift hub`` on a port (0 = any free; a restart reuses the first port).
 
-    def __init__(self, port: int = 0):
+    Everything the hub prints after its first line (a client thread's traceback, say) is
+    drained by a thread into ``log`` (a file, appended to across restarts): an unread pipe
+    would block the hub once full, and its output is the only trace of a hub-side failure."""
+
+    def __init__(self, port: int = 0, log: Path | None = None):
         self.port = port
+        self.log = log
         self.proc: subprocess.Popen | None = None
         self.url = ""
+        self.lines = 0
+        """Lines the hub printed after its URL (0 when all went well)."""
 
     def start(self, timeout: float = 20.0) -> HubProcess:
         deadline = time.monotonic() + timeout
@@ -110,11 +118,28 @@ class HubProcess:
             if line.startswith("hub listening on "):
                 self.url = line.split("hub listening on ", 1)[1].strip()
                 self.port = int(self.url.rsplit(":", 1)[1].strip("/"))
+                threading.Thread(
+                    target=self._drain, args=(self.proc.stdout,), daemon=True, name="hub-out"
+                ).start()
                 return self
             self.proc.wait(5)
             if time.monotonic() > deadline:
                 raise RuntimeError(f"hub did not start on port {self.port}: {line!r}")
             time.sleep(0.2)  # port still held by the old hub: retry
+
+    def _drain(self, pipe) -> None:
+        fh = self.log.open("a") if self.log is not None else None
+        try:
+            for line in pipe:
+                if line.startswith("clients: "):
+                    continue  # the second line of every start
+                self.lines += 1
+                if fh is not None:
+                    fh.write(line)
+                    fh.flush()
+        finally:
+            if fh is not None:
+                fh.close()
 
     def kill(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -163,8 +188,6 @@ class BusSpy:
     process's own log is cut off mid-write); it reconnects when its hub restarts."""
 
     def __init__(self, hub: HubProcess):
-        import threading
-
         self.hub = hub
         self.frames: list[tuple[float, int, bytes]] = []
         self.reconnects = 0
@@ -224,8 +247,8 @@ class RowRun:
     def __init__(self, row: Row, cfg: MatrixConfig, workdir: Path):
         self.row, self.cfg, self.dir = row, cfg, workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        self.hub_a = HubProcess()
-        self.hub_b = HubProcess()
+        self.hub_a = HubProcess(log=workdir / "hub_a.out")
+        self.hub_b = HubProcess(log=workdir / "hub_b.out")
         self.relay: subprocess.Popen | None = None
         self.controllers: list[subprocess.Popen] = []
         self.plants: list[subprocess.Popen] = []
@@ -420,6 +443,12 @@ class RowRun:
                     c = json.loads(f.read_text())
                     n_active = c["modes"].get("ACTIVE", 0)
                     self.notes.append(f"controller {k}: {c['cycles']} cycles, {n_active} ACTIVE")
+        first = self.dir / "ctl0.json"  # started before the plant: it must hear it
+        if first.exists() and json.loads(first.read_text())["frames"]["received"] == 0:
+            self.notes.append("controller 0 received no frame at all (a bus/hub failure)")
+        for name, hub in (("A", self.hub_a), ("B", self.hub_b)):
+            if hub.lines:
+                self.notes.append(f"hub {name} printed {hub.lines} lines (hub_{name.lower()}.out)")
         envelope = sum(c.get("envelope", {}).get("violations", 0) for c in ctls)
         fb = self.dir / "faultbus.json"
         relay = json.loads(fb.read_text()) if fb.exists() else {}
