@@ -147,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         or r.out_of_envelope
         or r.corrupted_accepted
         or any("wrote no summary" in n for n in r.notes)  # its envelope count is unknown
+        or any("received no frame" in n for n in r.notes)  # the row did not test anything
     ]
     if bad:
         print(f"rows breaking a target: {', '.join(bad)}", file=sys.stderr)

@@ -48,6 +48,7 @@ def test_short_fault_matrix(tmp_path):
         assert r.corrupted_accepted == 0, (r.name, table)
         assert not [n for n in r.notes if "balance" in n], r.notes  # relay lost nothing
         assert not [n for n in r.notes if "no summary" in n], r.notes  # envelope counted
+        assert not [n for n in r.notes if "no frame" in n], r.notes  # the controller heard it
     ref = results["fault-free"]
     assert ref.active_frac > 0.9 and not any(ref.faults.values())
     flips = results["bitflip 0.05 (commands)"]
