@@ -60,7 +60,8 @@ class Spy(threading.Thread):
         self.cycle_ms: list[float] = []
         self.unanswered = 0
         """Triggers the next trigger overtook before any EcoStatus came (a missed deadline in
-        real time; impossible in lockstep, where the plant waits for the answer)."""
+        real time; in lockstep only an answer later than the plant's ``--command-timeout``,
+        0.5 s, after which the plant goes on without it)."""
         self._t_trigger: float | None = None
         self._halt = threading.Event()
         self.ready = threading.Event()
