@@ -32,6 +32,7 @@ import math
 import signal
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import can
