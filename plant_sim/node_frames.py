@@ -19,6 +19,7 @@ from plant_sim.frames import (
     BURST_ORDER,
     CONTROLLER_ADDRESS,
     PLANT_ADDRESSES,
+    TRIGGER_MESSAGE,
     SensorEncoder,
     actuator_command,
     interpret_tc1,
@@ -111,10 +112,15 @@ class NodeFrames:
                     continue
                 self.send_message(name, out)
 
-    def resend_first_burst(self, out: PlantOutputs) -> None:
-        """Start-up: the t = 0 burst again (EEC3 and EC1 included), for a late controller."""
+    def resend_first_burst(self, out: PlantOutputs, trigger: bool = True) -> None:
+        """Start-up: the t = 0 burst again (EEC3 and EC1 included), for a late controller.
+
+        ``trigger=False`` leaves out the trigger frame (CCVS1): in lockstep a controller that
+        heard a start-up trigger would run one cycle more than one that subscribed a moment
+        later, and its control clock (and so its eco entry and gear decision phase) would run
+        one period ahead of the plant's; it announces itself without one."""
         self.restart_schedule()
-        self.send_burst(out)
+        self.send_burst(out, None if trigger else set(BURST_ORDER) - {TRIGGER_MESSAGE})
 
     # ------------------------------------------------------------------ receive
     def receive(self, msg) -> Decoded | None:

@@ -293,6 +293,9 @@ class PlantNode:
         Returns the number of bursts sent (0 when not waiting): one per command timeout in
         lockstep, one per control period in real time. The clock then starts with period 0's
         own burst, so a controller sees the t = 0 state once more than the bursts counted here.
+        In lockstep the bursts carry no trigger: the controller announces itself (EcoStatus,
+        PASSIVE) until its first trigger, so it runs exactly one cycle per plant period however
+        its start-up and ours interleave, and two runs of one drive are the same run.
         """
         cfg = self.config
         if cfg.wait_for_controller_s <= 0:
@@ -303,7 +306,7 @@ class PlantNode:
         sent = 0
         while self._status_period is None and time.perf_counter() < deadline:
             self._period_stamp_base(0.0)
-            self.frames.resend_first_burst(out)
+            self.frames.resend_first_burst(out, trigger=False)
             sent += 1
             self._receive_until(
                 min(time.perf_counter() + every, deadline), lambda: self._status_period is not None

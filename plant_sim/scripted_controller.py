@@ -63,6 +63,11 @@ class Commands:
     """EcoStatus EcoMode: 0 Passive, 1 Active."""
 
 
+ANNOUNCE = Commands(None, None, None, None, None, eco_mode=0)
+"""What a scripted controller sends before its first trigger: EcoStatus, PASSIVE."""
+ANNOUNCE_EVERY_S = 0.1
+
+
 def echo_commands(k: int) -> Commands:
     """No override, every trigger (TSC1 / TC1 / EcoStatus only)."""
     return Commands(0, None, None, None, TC1_TAKE_NO_ACTION, eco_mode=0)
@@ -247,12 +252,20 @@ class ScriptedController:
     ) -> int:
         """Answer until idle (or ``max_triggers``); returns the number of triggers answered."""
         last = time.perf_counter()
+        announce_at = last
         while max_triggers is None or self.triggers < max_triggers:
             now = time.perf_counter()
             limit = last + (idle_exit_s if self.triggers else startup_timeout_s)
             if now >= limit:
                 return self.triggers
+            if not self.triggers and now >= announce_at:
+                # as the real controller does: a lockstep plant's start-up bursts carry no
+                # trigger, it waits for a controller's EcoStatus (PASSIVE) to start its clock
+                self._send("EcoStatus", self.enc.status(ANNOUNCE))
+                announce_at = now + ANNOUNCE_EVERY_S
             timeout = limit - now
+            if not self.triggers:
+                timeout = min(timeout, max(0.0, announce_at - now))
             if self.repeat and self._current is not None:
                 timeout = max(0.0, min(timeout, min(self._next.values()) - now))
             msg = self.port.recv(timeout)

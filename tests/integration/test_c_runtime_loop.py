@@ -42,6 +42,9 @@ def test_c_runtime_drives_like_onnxruntime_over_the_bus(hub_url, tmp_path):
         assert summary["modes"].get("ACTIVE", 0) > 0.5 * summary["cycles"], why
         if rt == "c":
             assert "runtime C " in out and "libecoshift_policy.so" in out
+        # one cycle per plant period: a lockstep start-up burst carries no trigger, so the
+        # controller's clock is the plant's however the two processes' start-ups interleave
+        assert summary["cycles"] == plant["bus"]["periods"], why
         runs[rt] = metrics(plant)
     for k in ("mpg", "fuel_kg", "accel_rmse", "distance_km"):
         assert runs["c"][k] == pytest.approx(runs["onnxruntime"][k], rel=1e-3), k

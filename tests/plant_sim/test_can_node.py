@@ -134,10 +134,10 @@ def test_scripted_commands_follow_the_contract_and_the_log_decodes(hub_url, tmp_
     bus = doc["bus"]
     n = bus["periods"]
     assert n == 160 and bus["startup_bursts"] == 1 and bus["controller_timeouts"] == 0
-    assert f"triggers {n + 1} " in triggers  # the start-up burst plus one per period
+    assert f"triggers {n} " in triggers  # one per period: start-up bursts carry no trigger
     assert doc["controller"] == "bus:policy_id=0x5C121ED0"
-    # per-period classification, straight from the script (trigger k = period + 1)
-    ks = np.arange(1, n + 1)
+    # per-period classification, straight from the script (trigger k = period)
+    ks = np.arange(0, n)
     gaps = int(np.sum((ks >= 5) & (ks % 30 >= 25) & (ks % 30 < 28)))
     assert gaps > 0 and bus["fallback_periods"] == gaps
     assert bus["commands"]["TSC1"]["missing"] == bus["commands"]["TC1"]["missing"] == gaps
@@ -152,7 +152,7 @@ def test_scripted_commands_follow_the_contract_and_the_log_decodes(hub_url, tmp_
     # the same commands applied in process give the same trajectory, exactly
     tr = np.load(trace)
     assert set(TRACE_FIELDS) == set(tr.files)
-    ref = _replay(cycle, n, offset=1)
+    ref = _replay(cycle, n, offset=0)
     for name, col in ref.items():
         np.testing.assert_array_equal(tr[name], col, err_msg=name)
     assert np.sum(tr["shift_overridden"]) > 0  # some requests were infeasible
@@ -177,9 +177,9 @@ def test_scripted_commands_follow_the_contract_and_the_log_decodes(hub_url, tmp_
             done = tp.feed(m.arbitration_id, bytes(m.data), m.timestamp)
             if done is not None:
                 ec1.append(db.decode_message(codec["EC1"].frame_id, done[2]))
-    assert len(ccvs1_kph) == n + 1 and ec1 and ec1[0]["EngReferenceTorque"] == REFERENCE_TORQUE_NM
+    assert len(ccvs1_kph) == n and ec1 and ec1[0]["EngReferenceTorque"] == REFERENCE_TORQUE_NM
     # CCVS1 of period p carries the state after period p - 1
-    np.testing.assert_allclose(ccvs1_kph[2:], tr["speed_mps"][:-1] * 3.6, atol=1 / 256)
+    np.testing.assert_allclose(ccvs1_kph[1:], tr["speed_mps"][:-1] * 3.6, atol=1 / 256)
 
 
 def test_a_controller_that_dies_costs_at_most_its_presence_window(hub_url, tmp_path):
@@ -194,7 +194,7 @@ def test_a_controller_that_dies_costs_at_most_its_presence_window(hub_url, tmp_p
     bus = doc["bus"]
     assert bus["completed"] and bus["periods"] == 200
     assert bus["controller_timeouts"] == PRESENCE_PERIODS
-    assert bus["fallback_periods"] == 200 - 29  # 30 answers: start-up + periods 0-28
+    assert bus["fallback_periods"] == 200 - 30  # 30 answers: periods 0-29
     assert bus["wait_time_s"] < PRESENCE_PERIODS * (0.3 + QUIET_S) + 0.5
     assert entry(doc)["collisions"] == 0
 
