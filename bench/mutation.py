@@ -1,15 +1,22 @@
 """Operator mutation testing of the safety supervisor (and the actuation split), panda-style.
 
-    python bench/mutation.py                       # every mutant, 2 workers
-    python bench/mutation.py --sample 40 --seed 1  # a random sample
-    python bench/mutation.py --list                # the sites only
+    python bench/mutation.py --workers 1 --out /tmp/mut   # every mutant
+    python bench/mutation.py --sample 40 --seed 1         # a random sample
+    python bench/mutation.py --list                       # the sites only
+    python bench/mutation.py --sites controller/supervisor/shift.py:57   # the sites on a line
+    python bench/mutation.py --rerun /tmp/mut/mutation.json              # that run's survivors
 
 Each mutant swaps one operator in the target modules (``<``↔``<=``, ``>``↔``>=``, ``==``↔``!=``,
 ``and``↔``or``, ``+``↔``-``; docstrings and type annotations untouched), is written into a copy
 of the ``controller`` package in a temporary directory that goes first on ``PYTHONPATH``, and
 the supervisor's tests run against it (``pytest -x``: the first failure kills it; a mutant that
-cannot even be imported counts as killed). Survivors are listed with file, line and the mutated
-source line; docs/safety.md says why each remaining one is equivalent. Writes
+cannot even be imported counts as killed). The tests run in two tiers: the example tests
+(``FAST_TESTS``, seconds) on every mutant, and the Hypothesis fuzz file (``SLOW_TESTS``, about
+half a minute) only on the mutants the first tier leaves alive, so a survivor has met every test
+that exercises the supervisor. Hypothesis runs derandomised and without its example database,
+so a run is reproducible and no mutant's failing example is stored in the tree. Before the
+mutants, the unmutated source (unparsed the same way) must pass. Survivors are listed with file,
+line and the mutated source line; docs/safety.md says why each remaining one is equivalent. Writes
 ``OUT/mutation.json``. Targets: the supervisor (the single module ``controller/supervisor.py``
 or the package ``controller/supervisor/``, whichever exists) and ``controller/actuation.py``.
 """
@@ -31,7 +38,32 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-TESTS = ("tests/controller/test_supervisor.py", "tests/controller/test_actuation.py")
+FAST_TESTS = (
+    "tests/controller/test_supervisor.py",
+    "tests/controller/test_supervisor_boundaries.py",
+    "tests/controller/test_actuation.py",
+)
+SLOW_TESTS = ("tests/controller/test_supervisor_fuzz.py",)
+TESTS = FAST_TESTS + SLOW_TESTS
+PYTEST_FLAGS = (
+    "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", "-p", "no:xdist",
+    "-p", "no:benchmark", "-p", "_mutation_profile",
+)  # fmt: skip
+PROFILE_PLUGIN = """\
+# Loaded with -p before the test modules: settings() built at their import inherit this.
+import importlib.util
+from pathlib import Path
+
+from hypothesis import settings
+
+# The mutant must be the package the tests import, not the checkout's: fail loudly otherwise.
+_origin = Path(importlib.util.find_spec("controller").origin).resolve()
+if Path(__file__).resolve().parent not in _origin.parents:
+    raise SystemExit(f"mutation: tests would import {_origin}, not the mutant")
+
+settings.register_profile("mutation", database=None, derandomize=True)
+settings.load_profile("mutation")
+"""
 SWAPS = {
     ast.Lt: ast.LtE,
     ast.LtE: ast.Lt,
@@ -157,38 +189,75 @@ def mutate(source: str, index: int) -> str:
     raise IndexError(index)
 
 
-def run_mutant(site: Site, timeout_s: float) -> Outcome:
+def _pytest(tmp: str, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, str]:
+    """(failed, last output line) of one pytest run against the package copy in ``tmp``."""
+    env = {
+        **os.environ,
+        "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
+        "PYTHONDONTWRITEBYTECODE": "1",
+    }
+    # cwd is the copy: ``python -m`` puts the cwd first on sys.path, before PYTHONPATH, so with
+    # cwd=ROOT the tests would import the checkout's unmutated package.
+    cmd = [
+        sys.executable, "-m", "pytest", "--rootdir", str(ROOT), "-c", str(ROOT / "pyproject.toml"),
+        *PYTEST_FLAGS, *(str(ROOT / t) for t in tests),
+    ]  # fmt: skip
+    try:
+        r = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return True, "timeout (a hang is a detected change)"
+    tail = (r.stdout.strip().splitlines() or [""])[-1]
+    return r.returncode != 0, tail[:160]
+
+
+def run_mutant(site: Site | None, timeout_s: float) -> Outcome:
+    """Run the test tiers against one mutant (``site=None``: the unmutated, unparsed source)."""
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="mutant-") as tmp:
         shutil.copytree(
             ROOT / "controller", Path(tmp) / "controller",
             ignore=shutil.ignore_patterns("__pycache__"),
         )  # fmt: skip
-        target = Path(tmp) / site.file
-        target.write_text(mutate(target.read_text(), site.index))
-        env = {
-            **os.environ,
-            "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
-            "PYTHONDONTWRITEBYTECODE": "1",
-        }
-        cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *TESTS]
-        try:
-            r = subprocess.run(
-                cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s
+        (Path(tmp) / "_mutation_profile.py").write_text(PROFILE_PLUGIN)
+        for f in targets() if site is None else [ROOT / site.file]:
+            target = Path(tmp) / f.relative_to(ROOT)
+            src = target.read_text()
+            target.write_text(
+                ast.unparse(ast.parse(src)) if site is None else mutate(src, site.index)
             )
-        except subprocess.TimeoutExpired:
-            return Outcome(site, True, "timeout (a hang is a detected change)", timeout_s)
-    tail = (r.stdout.strip().splitlines() or [""])[-1]
-    return Outcome(site, r.returncode != 0, tail[:160], time.monotonic() - t0)
+        reason = ""
+        for tier, tests in (("fast", FAST_TESTS), ("fuzz", SLOW_TESTS)):
+            failed, tail = _pytest(tmp, tests, timeout_s)
+            reason = f"{tier}: {tail}"
+            if failed:
+                return Outcome(site, True, reason, time.monotonic() - t0)  # type: ignore[arg-type]
+    return Outcome(site, False, reason, time.monotonic() - t0)  # type: ignore[arg-type]
+
+
+def _select(all_sites: list[Site], specs: list[str]) -> list[Site]:
+    """Sites matching ``file:line`` or ``file:line:col`` specs."""
+    out = []
+    for spec in specs:
+        file, line, *col = spec.split(":")
+        hit = [
+            s for s in all_sites
+            if s.file == file and s.line == int(line) and (not col or s.col == int(col[0]))
+        ]  # fmt: skip
+        if not hit:
+            raise SystemExit(f"no mutable operator at {spec}")
+        out += [s for s in hit if s not in out]
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sample", type=int, help="run a random sample of N mutants")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--timeout", type=float, default=300.0, help="per mutant (s)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--timeout", type=float, default=120.0, help="per pytest run (s)")
     p.add_argument("--list", action="store_true", help="list the sites and exit")
+    p.add_argument("--sites", nargs="+", metavar="FILE:LINE[:COL]", help="only these sites")
+    p.add_argument("--rerun", type=Path, metavar="JSON", help="only that run's survivors")
     p.add_argument("--out", type=Path, default=Path("runs/mutation"))
     args = p.parse_args(argv)
     all_sites = sites(targets())
@@ -198,9 +267,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{len(all_sites)} sites")
         return 0
     chosen = all_sites
-    if args.sample and args.sample < len(all_sites):
-        chosen = random.Random(args.seed).sample(all_sites, args.sample)
+    if args.rerun:
+        old = json.loads(args.rerun.read_text())["survivors"]
+        specs = [f"{o['site']['file']}:{o['site']['line']}:{o['site']['col']}" for o in old]
+        chosen = _select(all_sites, specs)
+    if args.sites:
+        chosen = _select(all_sites, args.sites)
+    if args.sample and args.sample < len(chosen):
+        chosen = random.Random(args.seed).sample(chosen, args.sample)
     from tqdm import tqdm
+
+    baseline = run_mutant(None, args.timeout)
+    if baseline.killed:
+        print(f"the unmutated (unparsed) source fails its tests: {baseline.reason}")
+        return 1
 
     outcomes = []
     with ThreadPoolExecutor(args.workers) as pool:
@@ -220,6 +300,7 @@ def main(argv: list[str] | None = None) -> int:
                 "killed": killed,
                 "score": killed / len(outcomes) if outcomes else None,
                 "survivors": [asdict(o) for o in survivors],
+                "outcomes": [asdict(o) for o in outcomes],
             },
             indent=2,
         )
