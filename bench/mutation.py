@@ -210,6 +210,15 @@ def _pytest(tmp: str, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, s
     return r.returncode != 0, tail[:160]
 
 
+def _first_for(site: Site | None, tests: tuple[str, ...]) -> tuple[str, ...]:
+    """The tests of the mutated module first (with ``-x``, a kill then costs the fewest tests)."""
+    if site is None:
+        return tests
+    stem = Path(site.file).stem
+    near = tuple(t for t in tests if Path(t).stem == f"test_{stem}")
+    return near + tuple(t for t in tests if t not in near)
+
+
 def run_mutant(site: Site | None, timeout_s: float) -> Outcome:
     """Run the test tiers against one mutant (``site=None``: the unmutated, unparsed source)."""
     t0 = time.monotonic()
@@ -226,7 +235,7 @@ def run_mutant(site: Site | None, timeout_s: float) -> Outcome:
                 ast.unparse(ast.parse(src)) if site is None else mutate(src, site.index)
             )
         reason = ""
-        for tier, tests in (("fast", FAST_TESTS), ("fuzz", SLOW_TESTS)):
+        for tier, tests in (("fast", _first_for(site, FAST_TESTS)), ("fuzz", SLOW_TESTS)):
             failed, tail = _pytest(tmp, tests, timeout_s)
             reason = f"{tier}: {tail}"
             if failed:
@@ -285,8 +294,12 @@ def main(argv: list[str] | None = None) -> int:
     outcomes = []
     with ThreadPoolExecutor(args.workers) as pool:
         futures = [pool.submit(run_mutant, s, args.timeout) for s in chosen]
-        for f in tqdm(futures, desc="mutants", unit="mutant"):
-            outcomes.append(f.result())
+        args.out.mkdir(parents=True, exist_ok=True)
+        with (args.out / "outcomes.jsonl").open("w") as log:  # one line per mutant, as they end
+            for f in tqdm(futures, desc="mutants", unit="mutant"):
+                outcomes.append(f.result())
+                log.write(json.dumps(asdict(outcomes[-1])) + "\n")
+                log.flush()
     killed = sum(o.killed for o in outcomes)
     survivors = [o for o in outcomes if not o.killed]
     args.out.mkdir(parents=True, exist_ok=True)
