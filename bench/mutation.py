@@ -47,7 +47,7 @@ SLOW_TESTS = ("tests/controller/test_supervisor_fuzz.py",)
 TESTS = FAST_TESTS + SLOW_TESTS
 PYTEST_FLAGS = (
     "-x", "-q", "-p", "no:cacheprovider", "-p", "no:randomly", "-p", "no:xdist",
-    "-p", "no:benchmark", "-p", "_mutation_profile",
+    "-p", "no:benchmark", "-p", "_mutation_profile", "--assert=plain",
 )  # fmt: skip
 PROFILE_PLUGIN = """\
 # Loaded with -p before the test modules: settings() built at their import inherit this.
@@ -219,7 +219,9 @@ def _first_for(site: Site | None, tests: tuple[str, ...]) -> tuple[str, ...]:
     return near + tuple(t for t in tests if t not in near)
 
 
-def run_mutant(site: Site | None, timeout_s: float) -> Outcome:
+def run_mutant(
+    site: Site | None, timeout_s: float, fuzz: bool = True, fast: tuple[str, ...] = FAST_TESTS
+) -> Outcome:
     """Run the test tiers against one mutant (``site=None``: the unmutated, unparsed source)."""
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="mutant-") as tmp:
@@ -235,7 +237,8 @@ def run_mutant(site: Site | None, timeout_s: float) -> Outcome:
                 ast.unparse(ast.parse(src)) if site is None else mutate(src, site.index)
             )
         reason = ""
-        for tier, tests in (("fast", _first_for(site, FAST_TESTS)), ("fuzz", SLOW_TESTS)):
+        tiers = [("fast", _first_for(site, fast))] + [("fuzz", SLOW_TESTS)] * fuzz
+        for tier, tests in tiers:
             failed, tail = _pytest(tmp, tests, timeout_s)
             reason = f"{tier}: {tail}"
             if failed:
@@ -266,6 +269,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=120.0, help="per pytest run (s)")
     p.add_argument("--list", action="store_true", help="list the sites and exit")
     p.add_argument("--sites", nargs="+", metavar="FILE:LINE[:COL]", help="only these sites")
+    p.add_argument(
+        "--no-fuzz",
+        action="store_true",
+        help="example tests only (a quick pass; re-run its survivors with the fuzz tier)",
+    )
+    p.add_argument("--tests", nargs="+", metavar="FILE", help="example tests instead of FAST_TESTS")
+    p.add_argument(
+        "--resume", action="store_true", help="keep the outcomes already in OUT/outcomes.jsonl"
+    )
     p.add_argument("--rerun", type=Path, metavar="JSON", help="only that run's survivors")
     p.add_argument("--out", type=Path, default=Path("runs/mutation"))
     args = p.parse_args(argv)
@@ -275,6 +287,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{s.file}:{s.line}:{s.col} {s.old} -> {s.new} in {s.function}")
         print(f"{len(all_sites)} sites")
         return 0
+    fast = tuple(args.tests) if args.tests else FAST_TESTS
     chosen = all_sites
     if args.rerun:
         old = json.loads(args.rerun.read_text())["survivors"]
@@ -286,16 +299,23 @@ def main(argv: list[str] | None = None) -> int:
         chosen = random.Random(args.seed).sample(chosen, args.sample)
     from tqdm import tqdm
 
-    baseline = run_mutant(None, args.timeout)
+    baseline = run_mutant(None, args.timeout, not args.no_fuzz, fast)
     if baseline.killed:
         print(f"the unmutated (unparsed) source fails its tests: {baseline.reason}")
         return 1
 
     outcomes = []
+    log_path = args.out / "outcomes.jsonl"
+    if args.resume and log_path.exists():
+        for line in log_path.read_text().splitlines():
+            o = json.loads(line)
+            outcomes.append(Outcome(Site(**o["site"]), o["killed"], o["reason"], o["seconds"]))
+        done = {o.site for o in outcomes}
+        chosen = [s for s in chosen if s not in done]
     with ThreadPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(run_mutant, s, args.timeout) for s in chosen]
+        futures = [pool.submit(run_mutant, s, args.timeout, not args.no_fuzz, fast) for s in chosen]
         args.out.mkdir(parents=True, exist_ok=True)
-        with (args.out / "outcomes.jsonl").open("w") as log:  # one line per mutant, as they end
+        with log_path.open("a" if args.resume else "w") as log:  # one line per mutant, as they end
             for f in tqdm(futures, desc="mutants", unit="mutant"):
                 outcomes.append(f.result())
                 log.write(json.dumps(asdict(outcomes[-1])) + "\n")
@@ -307,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         json.dumps(
             {
                 "targets": [str(t.relative_to(ROOT)) for t in targets()],
-                "tests": TESTS,
+                "tests": fast if args.no_fuzz else fast + SLOW_TESTS,
                 "sites": len(all_sites),
                 "run": len(outcomes),
                 "killed": killed,
