@@ -29,6 +29,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -64,6 +65,49 @@ if Path(__file__).resolve().parent not in _origin.parents:
 settings.register_profile("mutation", database=None, derandomize=True)
 settings.load_profile("mutation")
 """
+TRACE_PLUGIN = """\
+# Which lines of the target modules each test runs (and which run outside any test: imports).
+import json, os, sys, threading
+
+import pytest
+
+_targets = set(json.loads(os.environ["MUTATION_TARGETS"]))
+_hits = {}
+_current = "<outside>"
+
+
+def _local(frame, event, arg):
+    if event == "line":
+        _hits.setdefault(_current, set()).add((frame.f_code.co_filename, frame.f_lineno))
+    return _local
+
+
+def _global(frame, event, arg):
+    if _targets is not None and frame.f_code.co_filename in _targets:
+        _hits.setdefault(_current, set()).add((frame.f_code.co_filename, frame.f_lineno))
+        return _local
+    return None
+
+
+sys.settrace(_global)
+threading.settrace(_global)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    global _current
+    _current = item.nodeid
+    yield
+    _current = "<outside>"
+
+
+def pytest_sessionfinish(session):
+    sys.settrace(None)
+    threading.settrace(None)
+    out = {k: sorted(f"{f}:{n}" for f, n in v) for k, v in _hits.items()}
+    with open(os.environ["MUTATION_TRACE_OUT"], "w") as fh:
+        json.dump(out, fh)
+"""
 SWAPS = {
     ast.Lt: ast.LtE,
     ast.LtE: ast.Lt,
@@ -92,6 +136,8 @@ class Site:
     old: str
     new: str
     function: str
+    end_line: int = 0
+    """Last line of the mutated expression (a test that runs none of its lines cannot kill)."""
 
 
 @dataclass
@@ -172,6 +218,7 @@ def sites(files: list[Path]) -> list[Site]:
                     SYMBOL[op],
                     SYMBOL[SWAPS[op]],
                     names.get(id(node), "<module>"),
+                    node.end_lineno or node.lineno,
                 )
             )
     return out
@@ -190,24 +237,89 @@ def mutate(source: str, index: int) -> str:
 
 
 def _pytest(tmp: str, tests: tuple[str, ...], timeout_s: float) -> tuple[bool, str]:
-    """(failed, last output line) of one pytest run against the package copy in ``tmp``."""
-    env = {
-        **os.environ,
-        "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
-        "PYTHONDONTWRITEBYTECODE": "1",
-    }
-    # cwd is the copy: ``python -m`` puts the cwd first on sys.path, before PYTHONPATH, so with
-    # cwd=ROOT the tests would import the checkout's unmutated package.
-    cmd = [
-        sys.executable, "-m", "pytest", "--rootdir", str(ROOT), "-c", str(ROOT / "pyproject.toml"),
-        *PYTEST_FLAGS, *(str(ROOT / t) for t in tests),
+    """(failed, last output line) of one pytest run against the package copy in ``tmp``.
+
+    Runs in a fork of this process, which has pytest, numpy and Hypothesis imported but never
+    ``controller``: the child imports the mutant from ``tmp`` (first on ``sys.path``) without
+    paying for an interpreter start per mutant. Its cwd is the copy too.
+    """
+    assert "controller" not in sys.modules, "the parent must not import the package it mutates"
+    log = Path(tmp) / "pytest.out"
+    args = [
+        "--rootdir", str(ROOT), "-c", str(ROOT / "pyproject.toml"), *PYTEST_FLAGS,
+        *(str(ROOT / t) for t in tests),
     ]  # fmt: skip
-    try:
-        r = subprocess.run(cmd, cwd=tmp, env=env, capture_output=True, text=True, timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        return True, "timeout (a hang is a detected change)"
-    tail = (r.stdout.strip().splitlines() or [""])[-1]
-    return r.returncode != 0, tail[:160]
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns
+        rc = 3
+        try:
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            os.chdir(tmp)
+            sys.path.insert(0, tmp)
+            os.environ["PYTHONPATH"] = f"{tmp}{os.pathsep}{ROOT}"
+            sys.dont_write_bytecode = True
+            import pytest
+
+            rc = int(pytest.main(args))
+        finally:
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(rc)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        done, status = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        if time.monotonic() > deadline:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            return True, "timeout (a hang is a detected change)"
+        time.sleep(0.02)
+    rc = os.waitstatus_to_exitcode(status)
+    lines = log.read_text(errors="replace").strip().splitlines() if log.exists() else []
+    return rc != 0, (lines or [f"exit {rc}"])[-1][:160]
+
+
+def coverage_map(tests: tuple[str, ...], timeout_s: float) -> dict[str, set[str]]:
+    """``{test node id: {"file:line", ...}}`` of the target modules, from one traced run of
+    ``tests`` on the checkout; key ``<outside>``: lines run outside any test (imports)."""
+    with tempfile.TemporaryDirectory(prefix="mutation-trace-") as tmp:
+        (Path(tmp) / "_mutation_trace.py").write_text(TRACE_PLUGIN)
+        out = Path(tmp) / "trace.json"
+        env = {
+            **os.environ,
+            "PYTHONPATH": f"{tmp}{os.pathsep}{ROOT}",
+            "MUTATION_TARGETS": json.dumps([str(t) for t in targets()]),
+            "MUTATION_TRACE_OUT": str(out),
+        }
+        cmd = [
+            sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-p", "no:randomly",
+            "-p", "no:xdist", "-p", "no:benchmark", "--assert=plain", "-p", "_mutation_trace",
+            *tests,
+        ]  # fmt: skip
+        r = subprocess.run(
+            cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s
+        )
+        if r.returncode != 0 or not out.exists():
+            raise SystemExit(f"traced run failed: {r.stdout[-2000:]}{r.stderr[-2000:]}")
+        raw = json.loads(out.read_text())
+    root = f"{ROOT}{os.sep}"
+    return {k: {x.removeprefix(root) for x in v} for k, v in raw.items()}
+
+
+def tests_for(site: Site, cov: dict[str, set[str]], fast: tuple[str, ...]) -> tuple[str, ...]:
+    """The tests that run a line of the mutated expression, the mutated module's own test file
+    first; all of ``fast`` if a line also runs outside a test (module level: import time)."""
+    lines = {f"{site.file}:{n}" for n in range(site.line, max(site.line, site.end_line) + 1)}
+    ordered = _first_for(site, fast)
+    if lines & cov.get("<outside>", set()):
+        return ordered
+    ids = [k for k, v in cov.items() if k != "<outside>" and lines & v]
+    return tuple(i for t in ordered for i in ids if i.split("::", 1)[0] == t)
 
 
 def _first_for(site: Site | None, tests: tuple[str, ...]) -> tuple[str, ...]:
@@ -220,10 +332,22 @@ def _first_for(site: Site | None, tests: tuple[str, ...]) -> tuple[str, ...]:
 
 
 def run_mutant(
-    site: Site | None, timeout_s: float, fuzz: bool = True, fast: tuple[str, ...] = FAST_TESTS
+    site: Site | None,
+    timeout_s: float,
+    fuzz: bool = True,
+    fast: tuple[str, ...] = FAST_TESTS,
+    cov: dict[str, set[str]] | None = None,
 ) -> Outcome:
-    """Run the test tiers against one mutant (``site=None``: the unmutated, unparsed source)."""
+    """Run the test tiers against one mutant (``site=None``: the unmutated, unparsed source).
+
+    With ``cov`` (see :func:`coverage_map`) the example tier runs only the tests that execute
+    the mutated line: the others cannot tell the mutant from the original."""
     t0 = time.monotonic()
+    selected = _first_for(site, fast)
+    if site is not None and cov is not None:
+        selected = tests_for(site, cov, fast)
+        if not selected:
+            return Outcome(site, False, "fast: no test runs this line", time.monotonic() - t0)
     with tempfile.TemporaryDirectory(prefix="mutant-") as tmp:
         shutil.copytree(
             ROOT / "controller", Path(tmp) / "controller",
@@ -237,7 +361,7 @@ def run_mutant(
                 ast.unparse(ast.parse(src)) if site is None else mutate(src, site.index)
             )
         reason = ""
-        tiers = [("fast", _first_for(site, fast))] + [("fuzz", SLOW_TESTS)] * fuzz
+        tiers = [("fast", selected)] + [("fuzz", SLOW_TESTS)] * fuzz
         for tier, tests in tiers:
             failed, tail = _pytest(tmp, tests, timeout_s)
             reason = f"{tier}: {tail}"
@@ -297,8 +421,19 @@ def main(argv: list[str] | None = None) -> int:
         chosen = _select(all_sites, args.sites)
     if args.sample and args.sample < len(chosen):
         chosen = random.Random(args.seed).sample(chosen, args.sample)
-    from tqdm import tqdm
+    import hypothesis  # noqa: F401  (imported once here; every forked test run reuses them)
+    import numpy  # noqa: F401
+    import pytest  # noqa: F401
+    import tqdm as tqdm_module
 
+    tqdm_module.tqdm.monitor_interval = 0  # no monitor thread in a process that forks
+    args.out.mkdir(parents=True, exist_ok=True)
+    cov_path = args.out / "coverage.json"
+    if args.resume and cov_path.exists():
+        cov = {k: set(v) for k, v in json.loads(cov_path.read_text()).items()}
+    else:
+        cov = coverage_map(fast, args.timeout * 5)
+        cov_path.write_text(json.dumps({k: sorted(v) for k, v in cov.items()}))
     baseline = run_mutant(None, args.timeout, not args.no_fuzz, fast)
     if baseline.killed:
         print(f"the unmutated (unparsed) source fails its tests: {baseline.reason}")
@@ -310,16 +445,22 @@ def main(argv: list[str] | None = None) -> int:
         for line in log_path.read_text().splitlines():
             o = json.loads(line)
             outcomes.append(Outcome(Site(**o["site"]), o["killed"], o["reason"], o["seconds"]))
-        done = {o.site for o in outcomes}
-        chosen = [s for s in chosen if s not in done]
-    with ThreadPoolExecutor(args.workers) as pool:
-        futures = [pool.submit(run_mutant, s, args.timeout, not args.no_fuzz, fast) for s in chosen]
-        args.out.mkdir(parents=True, exist_ok=True)
-        with log_path.open("a" if args.resume else "w") as log:  # one line per mutant, as they end
-            for f in tqdm(futures, desc="mutants", unit="mutant"):
-                outcomes.append(f.result())
-                log.write(json.dumps(asdict(outcomes[-1])) + "\n")
-                log.flush()
+        done = {(o.site.file, o.site.index) for o in outcomes}
+        chosen = [s for s in chosen if (s.file, s.index) not in done]
+
+    def one(site: Site) -> Outcome:
+        return run_mutant(site, args.timeout, not args.no_fuzz, fast, cov)
+
+    with log_path.open("a" if args.resume else "w") as log:  # one line per mutant, as they end
+        if args.workers > 1:
+            pool = ThreadPoolExecutor(args.workers)
+            results = (f.result() for f in [pool.submit(one, s) for s in chosen])
+        else:
+            results = (one(s) for s in chosen)
+        for o in tqdm_module.tqdm(results, total=len(chosen), desc="mutants", unit="mutant"):
+            outcomes.append(o)
+            log.write(json.dumps(asdict(o)) + "\n")
+            log.flush()
     killed = sum(o.killed for o in outcomes)
     survivors = [o for o in outcomes if not o.killed]
     args.out.mkdir(parents=True, exist_ok=True)
