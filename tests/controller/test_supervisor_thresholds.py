@@ -1,0 +1,230 @@
+"""Thresholds and conditions the operator mutants of ``bench/mutation.py`` left alive after
+test_supervisor.py and test_supervisor_boundaries.py: each test pins one comparison or one
+``and``/``or`` by its behaviour, at the limit, one step inside and one step outside where the
+limit is a number. The helpers are the ones test_supervisor.py drives the real supervisor with.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from test_supervisor import AGE_S, LIMITS, Drive, make_inputs, torque_of
+
+from controller.supervisor import (
+    TORQUE_RESOLUTION_PCT,
+    XBR_RESOLUTION_MPS2,
+    Command,
+    GearRequest,
+    Limits,
+    Mode,
+    OverrideMode,
+    PolicyProposal,
+    Reading,
+    SignalStatus,
+    envelope_violations,
+)
+from controller.supervisor.enums import EPS, TORQUE_RANGE_PCT, XBR_MIN_MPS2
+from controller.supervisor.health import proposal_problem
+
+
+def test_with_brake_kept_active_an_idle_brake_does_not_take_authority():
+    # brake_hands_back off: only a driver who brakes loses the upward authority and our XBR
+    lim = Limits(brake_hands_back=False)
+    d = Drive(limits=lim, accel_pedal_pct=0.0)
+    d.engage()
+    cmd, _ = d.run(0.5, torque=60.0)
+    assert d.mode is Mode.ACTIVE
+    assert torque_of(cmd) == 60.0
+    cmd, _ = d.run(0.5, torque=50.0, brake=-1.0)
+    assert cmd.brake_accel_mps2 == -1.0
+    assert LIMITS.brake_hands_back  # the default hands back instead (test_supervisor.py)
+
+
+def test_with_brake_kept_active_a_held_brake_sample_still_counts_as_braking():
+    # one bad CCVS1 sample while the driver brakes: the held brake switch (not the fresh
+    # value, which is missing) must keep the authority at the driver's demand and XBR off
+    d = Drive(limits=Limits(brake_hands_back=False), accel_pedal_pct=0.0)
+    d.engage()
+    braking = {"brake_switch": 1.0, "brake_pedal_pct": 0.0}
+    cmd, _ = d.run(0.3, torque=60.0, brake=-1.0, **braking)
+    assert torque_of(cmd) == 50.0 and cmd.brake_accel_mps2 is None
+    bad = Reading(math.nan, AGE_S, SignalStatus.ERROR)
+    cmd, reason = d.tick(torque=60.0, brake=-1.0, brake_switch=bad, brake_pedal_pct=0.0)
+    assert d.mode is Mode.ACTIVE, reason  # held for one sample: still active
+    assert d.state.stats.held_samples >= 1
+    assert torque_of(cmd) == 50.0
+    assert cmd.brake_accel_mps2 is None
+
+
+@pytest.mark.parametrize(
+    ("max_available", "sent"),
+    [
+        (45.125 - EPS / 2, 45.125),  # inside the float tolerance: the grid point itself
+        (45.125 - EPS, 45.125),  # exactly at the tolerance: still the grid point
+        (45.125 - 2 * EPS, 45.0),  # outside: one grid step below, never above the limit
+    ],
+)
+def test_a_band_top_within_float_noise_of_a_grid_point_keeps_that_point(max_available, sent):
+    # the request is rounded up towards the driver (50 %) and lands on 45.125; it is above
+    # the band top (max available) only by float noise up to EPS, so it stays
+    d = Drive(max_available_pct=Reading(max_available, AGE_S))
+    d.engage()
+    cmd, _ = d.run(0.5, torque=48.0)
+    assert torque_of(cmd) == sent
+
+
+# --- envelope_violations at its tolerances ------------------------------------------------------
+
+
+def _active(torque: float, brake: float | None = None) -> Command:
+    return Command(
+        mode=Mode.ACTIVE,
+        override_mode=OverrideMode.TORQUE_CONTROL,
+        engine_torque_pct=torque,
+        brake_accel_mps2=brake,
+        gear_request=GearRequest.TAKE_NO_ACTION,
+    )
+
+
+def _violations(cmd: Command, **over) -> tuple[str, ...]:
+    return envelope_violations(cmd, make_inputs(1.0, eco_enable=True, **over), LIMITS)
+
+
+def test_envelope_brake_range_is_checked_for_finite_demands():
+    released = {"accel_pedal_pct": 0.0}
+    assert _violations(_active(50.0, LIMITS.brake_min_accel_mps2), **released) == ()
+    too_strong = LIMITS.brake_min_accel_mps2 - XBR_RESOLUTION_MPS2
+    assert any("outside" in v for v in _violations(_active(50.0, too_strong), **released))
+    assert any("outside" in v for v in _violations(_active(50.0, 0.0), **released))
+
+
+def test_envelope_grid_tolerance_is_one_millionth_of_a_step():
+    released = {"accel_pedal_pct": 0.0}
+    # exactly 1e-6 of a step off the grid (powers of two: exact in binary) is on it; 2e-6 not
+    assert _violations(_active(50.0, -1e-6 * XBR_RESOLUTION_MPS2), **released) == ()
+    off = _violations(_active(50.0, -1.0 - 2e-6 * XBR_RESOLUTION_MPS2), **released)
+    assert any("not on the XBR grid" in v for v in off)
+    at_zero = {"driver_demand_pct": 0.0}
+    assert _violations(_active(1e-6 * TORQUE_RESOLUTION_PCT), **at_zero) == ()
+    off = _violations(_active(2e-6 * TORQUE_RESOLUTION_PCT), **at_zero)
+    assert any("grid" in v for v in off)
+
+
+def test_envelope_absolute_torque_limits_tolerate_exactly_eps():
+    lo, hi = LIMITS.torque_min_pct, LIMITS.torque_max_pct
+    assert _violations(_active(lo - EPS), driver_demand_pct=0.0) == ()
+    assert any("outside [" in v for v in _violations(_active(lo - 2 * EPS), driver_demand_pct=0.0))
+    assert _violations(_active(hi + EPS), driver_demand_pct=80.0) == ()
+    assert any("outside [" in v for v in _violations(_active(hi + 2 * EPS), driver_demand_pct=80.0))
+
+
+def test_envelope_authority_band_tolerates_exactly_eps():
+    # driver 50 %: the band is [10, 70]
+    assert _violations(_active(70.0 + EPS)) == ()
+    assert any("outside band" in v for v in _violations(_active(70.0 + 2 * EPS)))
+    assert _violations(_active(10.0 - EPS)) == ()
+    assert any("outside band" in v for v in _violations(_active(10.0 - 2 * EPS)))
+
+
+def test_envelope_brake_minimum_tolerates_exactly_eps():
+    # EPS beyond the minimum is off the XBR grid (EPS is 2e-6 of a step) but not out of range
+    at = _violations(_active(50.0, LIMITS.brake_min_accel_mps2 - EPS), accel_pedal_pct=0.0)
+    assert any("not on the XBR grid" in v for v in at)
+    assert not any("outside" in v for v in at)
+
+
+def test_envelope_max_available_tolerates_exactly_eps():
+    ma = {"max_available_pct": 60.0}
+    assert _violations(_active(60.0 + EPS), **ma) == ()
+    assert any("above max available" in v for v in _violations(_active(60.0 + 2 * EPS), **ma))
+
+
+# --- the torque request ----------------------------------------------------------------------
+
+
+def test_at_zero_offset_an_off_grid_driver_demand_is_rounded_down():
+    # the policy asks for exactly the driver's demand: the grid point below it is sent, never
+    # the one above (no torque the driver did not ask for)
+    d = Drive(driver_demand_pct=50.06)
+    d.engage()
+    cmd, _ = d.run(0.2, torque=50.06)
+    assert torque_of(cmd) == 50.0
+
+
+def test_the_clamp_counter_counts_only_proposals_outside_the_band():
+    d = Drive()
+    d.engage()
+    d.run(0.5, torque=60.0)  # inside the band
+    assert d.state.stats.torque_clamps == 0
+    _, reason = d.tick(torque=70.125)  # one grid step above driver + 20
+    assert d.state.stats.torque_clamps == 1
+    assert "torque 70.125 % clamped to [10, 70]" in reason
+
+
+def test_a_proposal_exactly_eps_outside_the_band_is_not_a_clamp():
+    # driver 0 % and max available 0 %: the band is [0, 0]; EPS above it is float noise
+    d = Drive(driver_demand_pct=0.0, max_available_pct=Reading(0.0, AGE_S))
+    d.engage()
+    d.run(0.2, torque=EPS)
+    assert d.state.stats.torque_clamps == 0
+    _, reason = d.tick(torque=2 * EPS)
+    assert d.state.stats.torque_clamps == 1 and "clamped" in reason
+
+
+def test_the_real_time_window_rolls_over_at_exactly_its_length():
+    # 125 ms calls (exact in binary): the 250 ms window ends on the second call after its start
+    fast = Limits(rate_away_pct_per_s=1000.0)  # the window is the binding limit
+    d = Drive(limits=fast, dt=0.125)
+    d.engage()
+    offsets = [torque_of(d.tick(torque=10.0)[0]) - 50.0 for _ in range(4)]
+    # window from entry: -15 at most; it rolls over on the second call (at exactly 0.25 s),
+    # so the third call may go 15 further
+    assert offsets == [-15.0, -15.0, -30.0, -30.0]
+
+
+def test_a_soft_handback_releases_the_brake_at_the_release_jerk():
+    d = Drive(accel_pedal_pct=0.0)
+    d.engage()
+    cmd, _ = d.run(1.0, brake=-1.0)
+    assert cmd.brake_accel_mps2 == -1.0
+    d.enable = False
+    cmd, _ = d.tick(brake=-1.0)
+    assert d.mode is Mode.ACTIVE  # the hand-back waits for the brake to be released
+    step_mps2 = LIMITS.brake_release_jerk_mps3 * d.dt
+    # one release step (rounded towards less braking on the XBR grid)
+    assert -1.0 + step_mps2 <= cmd.brake_accel_mps2 < -1.0 + step_mps2 + XBR_RESOLUTION_MPS2
+    brakes = [cmd.brake_accel_mps2]
+    while d.mode is Mode.ACTIVE:
+        cmd, reason = d.tick(brake=-1.0)
+        brakes.append(cmd.brake_accel_mps2)
+    assert "soft hand-back complete" in reason
+    applied = brakes[:-1]
+    assert brakes[-1] is None and applied == sorted(applied)  # released, never re-applied
+    # 1 m/s^2 at 0.05 per call, each rounded towards 0: 19 calls with a demand, then 0
+    assert len(applied) == round(1.0 / step_mps2) - 1
+
+
+def test_a_soft_handback_completes_at_the_band_point_nearest_the_driver():
+    # max available 40 % below the driver's 50 %: the nearest the request can get is 40 %
+    d = Drive(max_available_pct=Reading(40.0, AGE_S))
+    d.engage()
+    cmd, _ = d.run(0.2)
+    assert torque_of(cmd) == 40.0
+    d.enable = False
+    cmd, reason = d.tick()
+    assert d.mode is Mode.PASSIVE and "soft hand-back complete" in reason
+
+
+@pytest.mark.parametrize("torque", TORQUE_RANGE_PCT)
+def test_proposal_torque_range_includes_its_ends(torque):
+    assert proposal_problem(PolicyProposal(torque, 0.0, 0, 1, 0.0)) is None
+    beyond = torque + (TORQUE_RESOLUTION_PCT if torque > 0 else -TORQUE_RESOLUTION_PCT)
+    assert "outside the J1939 range" in proposal_problem(PolicyProposal(beyond, 0.0, 0, 1, 0.0))
+
+
+@pytest.mark.parametrize("brake", [XBR_MIN_MPS2, 0.0])
+def test_proposal_brake_range_includes_its_ends(brake):
+    assert proposal_problem(PolicyProposal(50.0, brake, 0, 1, 0.0)) is None
+    beyond = brake + (XBR_RESOLUTION_MPS2 if brake == 0.0 else -XBR_RESOLUTION_MPS2)
+    assert "brake demand" in proposal_problem(PolicyProposal(50.0, beyond, 0, 1, 0.0))
