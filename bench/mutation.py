@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FAST_TESTS = (
     "tests/controller/test_supervisor.py",
     "tests/controller/test_supervisor_boundaries.py",
+    "tests/controller/test_supervisor_thresholds.py",
     "tests/controller/test_actuation.py",
 )
 SLOW_TESTS = ("tests/controller/test_supervisor_fuzz.py",)
@@ -327,7 +328,8 @@ def _first_for(site: Site | None, tests: tuple[str, ...]) -> tuple[str, ...]:
     if site is None:
         return tests
     stem = Path(site.file).stem
-    near = tuple(t for t in tests if Path(t).stem == f"test_{stem}")
+    own = {f"test_{stem}", *(["test_supervisor_boundaries"] if stem == "limits" else [])}
+    near = tuple(t for t in tests if Path(t).stem in own)
     return near + tuple(t for t in tests if t not in near)
 
 

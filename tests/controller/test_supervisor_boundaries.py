@@ -103,6 +103,9 @@ def test_torque_fields_range_grid_and_order():
     assert ok(torque_min_pct=lo).torque_min_pct == lo
     refused("torque_min_pct = -125.125", torque_min_pct=lo - r)
     refused("multiple of the TSC1 resolution", torque_max_pct=99.9)
+    # the grid tolerance is 1e-9 of a step, exclusive (r is a power of two: exact)
+    refused("multiple of the TSC1 resolution", authority_up_pct=1e-9 * r)
+    assert ok(authority_up_pct=0.5e-9 * r).authority_up_pct == 0.5e-9 * r
     assert ok(torque_max_pct=99.875).torque_max_pct == 99.875
     refused("torque_min_pct = 50.0: must be < torque_max_pct=50.0", torque_min_pct=50.0,
             torque_max_pct=50.0)  # fmt: skip
@@ -130,6 +133,7 @@ def test_gear_ratios_non_empty_positive_strictly_decreasing():
     refused("gear_ratios\\[1\\] = 2.0: must be < gear_ratios\\[0\\]=2.0", gear_ratios=(2.0, 2.0))
     refused("gear_ratios\\[1\\] = 0.0", gear_ratios=(2.0, 0.0))
     assert ok(gear_ratios=(2.0, 1.999)).n_gears == 2
+    assert ok(gear_ratios=(1.0,)).n_gears == 1  # one gear is enough
 
 
 def test_shift_margin_and_engine_speed_limits():

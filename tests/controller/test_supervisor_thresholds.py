@@ -23,6 +23,7 @@ from controller.supervisor import (
     Reading,
     SignalStatus,
     envelope_violations,
+    step,
 )
 from controller.supervisor.enums import EPS, TORQUE_RANGE_PCT, XBR_MIN_MPS2
 from controller.supervisor.health import proposal_problem
@@ -228,3 +229,64 @@ def test_proposal_brake_range_includes_its_ends(brake):
     assert proposal_problem(PolicyProposal(50.0, brake, 0, 1, 0.0)) is None
     beyond = brake + (XBR_RESOLUTION_MPS2 if brake == 0.0 else -XBR_RESOLUTION_MPS2)
     assert "brake demand" in proposal_problem(PolicyProposal(50.0, beyond, 0, 1, 0.0))
+
+
+# --- policy output timing ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("age", "fresh"), [(0.125, True), (0.25, True), (0.375, False)])
+def test_a_proposal_exactly_at_the_maximum_age_is_still_fresh(age, fresh):
+    # 0.25 s limit and 0.125 s steps: the ages are exact in binary, so "at the limit" is exact
+    d = Drive(limits=Limits(policy_max_age_s=0.25), dt=0.125)
+    d.engage()
+    t = d.t + d.dt
+    d.tick(proposal=PolicyProposal(55.0, 0.0, 0, 10_000, t - age))
+    assert (d.mode is Mode.ACTIVE) is fresh
+
+
+def test_an_invalid_output_exactly_one_window_old_no_longer_counts():
+    # five invalid outputs, the first exactly policy_bad_window_s (1 s) before the fifth: only
+    # four are within the window, so no FAULT (one step inside: test_supervisor.py row 6)
+    d = Drive(dt=0.125)
+    d.engage()
+    for _ in range(4):
+        d.tick(torque=math.nan)
+        d.tick(torque=55.0)
+    d.tick(torque=math.nan)
+    assert d.state.stats.policy_violations == 5
+    assert d.mode is Mode.ACTIVE
+    d.tick(torque=55.0)
+    d.tick(torque=math.nan)  # 4 within the last second again (1.0 s after the second)
+    assert d.mode is Mode.ACTIVE
+
+
+# --- the clock path and the FALLBACK reason ------------------------------------------------------
+
+
+def test_a_clock_fault_with_the_bus_lost_requests_exit_and_the_request_stays():
+    d = Drive()
+    d.engage()
+    back = make_inputs(d.t - 0.001, eco_enable=True, bus_lost=True)
+    state, cmd, _ = step(d.state, back, None, LIMITS)
+    assert cmd.exit_requested and state.exit_requested
+    # a later clock fault without bus loss keeps the request (latched)
+    state, cmd, _ = step(state, make_inputs(math.nan, eco_enable=True), None, LIMITS)
+    assert cmd.exit_requested
+    # and without either, no exit is requested
+    d2 = Drive()
+    d2.engage()
+    _, cmd, _ = step(d2.state, make_inputs(math.nan, eco_enable=True), None, LIMITS)
+    assert not cmd.exit_requested
+
+
+def test_fallback_over_is_said_once_when_fallback_ends():
+    d = Drive()
+    d.engage()
+    d.tick(loop_overrun=True)  # R-hard: FALLBACK
+    assert d.mode is Mode.FALLBACK
+    reasons = []
+    while d.mode is Mode.FALLBACK:
+        reasons.append(d.tick()[1])
+    assert all("fallback over" not in r for r in reasons[:-1])
+    assert reasons[-1].startswith("PASSIVE: fallback over; ")
+    assert "fallback over" not in d.tick()[1]  # PASSIVE stays PASSIVE: not said again
