@@ -23,6 +23,7 @@ from controller.supervisor import (
     Reading,
     SignalStatus,
     envelope_violations,
+    shift_block_reason,
     step,
 )
 from controller.supervisor.enums import EPS, TORQUE_RANGE_PCT, XBR_MIN_MPS2
@@ -290,3 +291,52 @@ def test_fallback_over_is_said_once_when_fallback_ends():
     assert all("fallback over" not in r for r in reasons[:-1])
     assert reasons[-1].startswith("PASSIVE: fallback over; ")
     assert "fallback over" not in d.tick()[1]  # PASSIVE stays PASSIVE: not said again
+
+
+def test_fallback_ends_at_exactly_fallback_hold_s():
+    # 0.125 s steps and a 0.25 s hold: FALLBACK for the two calls before 0.25 s, PASSIVE at it
+    d = Drive(limits=Limits(fallback_hold_s=0.25), dt=0.125)
+    d.engage()
+    d.tick(loop_overrun=True)
+    modes = [d.tick()[0].mode for _ in range(2)]
+    assert modes == [Mode.FALLBACK, Mode.PASSIVE]
+
+
+def test_two_calls_at_the_same_instant_are_not_a_clock_fault():
+    d = Drive()
+    d.engage()
+    d.tick(torque=55.0)
+    cmd, reason = d.tick(dt=0.0, torque=55.0)
+    assert d.mode is Mode.ACTIVE and "clock" not in reason
+    assert torque_of(cmd) > 50.0
+
+
+def test_the_soft_handback_reason_says_why():
+    d = Drive()
+    d.engage()
+    d.run(0.2, torque=60.0)
+    d.enable = False
+    _, reason = d.tick(torque=60.0)
+    assert "soft hand-back (eco switched off)" in reason
+    d.enable = True  # switched on again during the ramp: the ramp goes on
+    _, reason = d.tick(torque=60.0)
+    assert d.mode is Mode.ACTIVE and "soft hand-back (in progress)" in reason
+
+
+def test_first_and_top_gear_are_forward_gears():
+    lim = Limits(shift_rpm_margin_rpm=0.0)
+    # 1st -> 2nd at 1500 rpm in 2nd; 10th -> 9th at 1500 rpm in 9th
+    assert shift_block_reason(+1, 1.0, False, 1500.0 / lim.gear_ratios[1], None, lim) is None
+    top = float(lim.n_gears)
+    assert shift_block_reason(-1, top, False, 1500.0 / lim.gear_ratios[-2], None, lim) is None
+
+
+def test_a_shift_request_is_repeated_until_exactly_the_ack_timeout():
+    # 0.125 s steps (exact): still requested at exactly shift_ack_timeout_s (0.5 s), then dropped
+    d = Drive(dt=0.125)
+    d.engage()
+    cmd, _ = d.tick(gear=1)
+    assert cmd.gear_request is GearRequest.UPSHIFT_1
+    requests = [d.tick(gear=0)[0].gear_request for _ in range(5)]
+    assert requests == [GearRequest.UPSHIFT_1] * 4 + [GearRequest.HOLD]
+    assert d.state.stats.shift_ack_timeouts == 1
