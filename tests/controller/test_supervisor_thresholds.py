@@ -28,6 +28,7 @@ from controller.supervisor import (
 )
 from controller.supervisor.enums import EPS, TORQUE_RANGE_PCT, XBR_MIN_MPS2
 from controller.supervisor.health import proposal_problem
+from controller.supervisor.signals import SIGNAL_INDEX, SIGNALS, plausible
 
 
 def test_with_brake_kept_active_an_idle_brake_does_not_take_authority():
@@ -340,3 +341,37 @@ def test_a_shift_request_is_repeated_until_exactly_the_ack_timeout():
     requests = [d.tick(gear=0)[0].gear_request for _ in range(5)]
     assert requests == [GearRequest.UPSHIFT_1] * 4 + [GearRequest.HOLD]
     assert d.state.stats.shift_ack_timeouts == 1
+
+
+# --- plausibility ranges -----------------------------------------------------------------------
+
+_TOP_SHAFT = LIMITS.engine_speed_plausible_max_rpm / LIMITS.gear_ratios[-1]
+PLAUSIBLE_RANGES = {
+    "driver_demand_pct": TORQUE_RANGE_PCT,
+    "actual_torque_pct": TORQUE_RANGE_PCT,
+    "accel_pedal_pct": (0.0, 100.0),
+    "brake_pedal_pct": (0.0, 100.0),
+    "max_available_pct": (0.0, 100.0),
+    "engine_speed_rpm": (0.0, LIMITS.engine_speed_plausible_max_rpm),
+    "vehicle_speed_kph": (0.0, LIMITS.vehicle_speed_plausible_max_kph),
+    "output_shaft_speed_rpm": (0.0, _TOP_SHAFT),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PLAUSIBLE_RANGES))
+def test_plausible_ranges_include_both_ends_and_nothing_beyond(name):
+    spec = SIGNALS[SIGNAL_INDEX[name]]
+    lo, hi = PLAUSIBLE_RANGES[name]
+    for limit, outward in ((lo, -math.inf), (hi, math.inf)):
+        assert plausible(spec, limit, LIMITS), (name, limit)
+        assert plausible(spec, math.nextafter(limit, -outward), LIMITS)  # one step inside
+        assert not plausible(spec, math.nextafter(limit, outward), LIMITS)  # one step out
+
+
+def test_plausible_gears_are_whole_numbers_from_the_lowest_reverse_to_the_top_gear():
+    spec = SIGNALS[SIGNAL_INDEX["current_gear"]]
+    lo, hi = LIMITS.gear_plausible_min, LIMITS.n_gears
+    for g in (lo, 0, 1, hi):
+        assert plausible(spec, float(g), LIMITS), g
+    for g in (lo - 1, hi + 1, 2.5):
+        assert not plausible(spec, float(g), LIMITS), g
