@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from test_supervisor import AGE_S, LIMITS, Drive, make_inputs, torque_of
+from test_supervisor import AGE_S, LIMITS, Drive, make_inputs, shaft_rpm_at, torque_of
 
 from controller.supervisor import (
     TORQUE_RESOLUTION_PCT,
@@ -375,3 +375,39 @@ def test_plausible_gears_are_whole_numbers_from_the_lowest_reverse_to_the_top_ge
         assert plausible(spec, float(g), LIMITS), g
     for g in (lo - 1, hi + 1, 2.5):
         assert not plausible(spec, float(g), LIMITS), g
+
+
+# --- freshness, speed cross-check, sample times ---------------------------------------------------
+
+
+def test_a_reading_of_age_zero_is_fresh_and_a_negative_age_is_not():
+    d = Drive()
+    d.engage()
+    d.tick(engine_speed_rpm=Reading(1868.0, 0.0))
+    assert d.mode is Mode.ACTIVE
+    d.tick(engine_speed_rpm=Reading(1868.0, math.nextafter(0.0, -1.0)))
+    assert d.mode is Mode.FALLBACK
+
+
+def test_speed_mismatch_hands_back_only_beyond_exactly_the_limit():
+    # 7.2 km/h against a standing output shaft is exactly 2.0 m/s apart (7.2 = 2 x 3.6 in binary)
+    assert LIMITS.speed_mismatch_max_mps == 7.2 / 3.6
+    slow = {"vehicle_speed_kph": 7.2, "output_shaft_speed_rpm": 0.0, "current_gear": 1.0}
+    d = Drive(limits=Limits(active_speed_min_kph=0.0), **slow)
+    d.engage()  # entry allowed at exactly the limit
+    d.tick(vehicle_speed_kph=math.nextafter(7.2, 0.0))  # one step inside
+    assert d.mode is Mode.ACTIVE
+    _, reason = d.tick(vehicle_speed_kph=math.nextafter(7.2, 10.0))  # one step outside
+    assert d.mode is Mode.FALLBACK and "differ by" in reason
+
+
+def test_the_speed_plausibility_gap_is_between_sample_times_not_call_times():
+    # the last good CCVS1 sample was 0.2 s old; 0.1 s later a brand-new one is 6 km/h faster:
+    # 0.3 s between the samples allows 9 km/h, so it is believed (not held)
+    d = Drive(dt=0.1)
+    d.engage()
+    d.tick(vehicle_speed_kph=Reading(60.0, 0.2))
+    held = d.state.stats.held_samples
+    d.tick(vehicle_speed_kph=Reading(66.0, 0.0), output_shaft_speed_rpm=shaft_rpm_at(66.0))
+    assert d.state.stats.held_samples == held
+    assert d.mode is Mode.ACTIVE
