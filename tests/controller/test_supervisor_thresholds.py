@@ -411,3 +411,41 @@ def test_the_speed_plausibility_gap_is_between_sample_times_not_call_times():
     d.tick(vehicle_speed_kph=Reading(66.0, 0.0), output_shaft_speed_rpm=shaft_rpm_at(66.0))
     assert d.state.stats.held_samples == held
     assert d.mode is Mode.ACTIVE
+
+
+def test_a_speed_jump_of_exactly_the_plausible_rate_is_believed():
+    # 0.125 s between samples (exact): 30 km/h/s allows exactly 3.75 km/h
+    d = Drive(dt=0.125)
+    d.engage()
+    d.tick(vehicle_speed_kph=Reading(60.0, 0.0))
+    held = d.state.stats.held_samples
+    at = {"vehicle_speed_kph": Reading(63.75, 0.0), "output_shaft_speed_rpm": shaft_rpm_at(63.75)}
+    d.tick(**at)
+    assert d.state.stats.held_samples == held  # believed
+    beyond = math.nextafter(63.75 + 3.75, math.inf)
+    d.tick(vehicle_speed_kph=Reading(beyond, 0.0), output_shaft_speed_rpm=shaft_rpm_at(beyond))
+    assert d.state.stats.held_samples == held + 1  # one step more: held, not believed
+
+
+# CCVS1 at 125 ms: the hold window is 1.5 periods = 0.1875 s, exact in binary
+_HOLD = Limits(ccvs1_period_s=0.125)
+_BAD = SignalStatus.ERROR
+
+
+@pytest.mark.parametrize(("gap_s", "held"), [(0.125, True), (0.1875, True), (0.25, False)])
+def test_a_bad_sample_is_bridged_up_to_exactly_the_hold_window_after_the_last_good(gap_s, held):
+    d = Drive(limits=_HOLD, dt=0.0625)
+    d.engage()
+    d.tick(vehicle_speed_kph=Reading(60.0, 0.0))
+    d.tick(dt=gap_s, vehicle_speed_kph=Reading(math.nan, 0.0, _BAD))
+    assert (d.mode is Mode.ACTIVE) is held
+
+
+@pytest.mark.parametrize(("age_s", "held"), [(0.125, True), (0.1875, True), (0.25, False)])
+def test_a_bad_sample_is_bridged_only_while_it_is_at_most_the_hold_window_old(age_s, held):
+    # the bad sample is the frame right after the last good one (same sample time)
+    d = Drive(limits=_HOLD, dt=0.0625)
+    d.engage()
+    d.tick(vehicle_speed_kph=Reading(60.0, 0.0))
+    d.tick(dt=age_s, vehicle_speed_kph=Reading(math.nan, age_s, _BAD))
+    assert (d.mode is Mode.ACTIVE) is held
