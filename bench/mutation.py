@@ -416,9 +416,11 @@ def main(argv: list[str] | None = None) -> int:
     fast = tuple(args.tests) if args.tests else FAST_TESTS
     chosen = all_sites
     if args.rerun:
-        old = json.loads(args.rerun.read_text())["survivors"]
-        specs = [f"{o['site']['file']}:{o['site']['line']}:{o['site']['col']}" for o in old]
-        chosen = _select(all_sites, specs)
+        old = {
+            (o["site"]["file"], o["site"]["index"])
+            for o in json.loads(args.rerun.read_text())["survivors"]
+        }
+        chosen = [s for s in all_sites if (s.file, s.index) in old]
     if args.sites:
         chosen = _select(all_sites, args.sites)
     if args.sample and args.sample < len(chosen):
