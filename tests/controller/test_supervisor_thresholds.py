@@ -330,6 +330,9 @@ def test_first_and_top_gear_are_forward_gears():
     assert shift_block_reason(+1, 1.0, False, 1500.0 / lim.gear_ratios[1], None, lim) is None
     top = float(lim.n_gears)
     assert shift_block_reason(-1, top, False, 1500.0 / lim.gear_ratios[-2], None, lim) is None
+    # and both may be shifted into: 2nd -> 1st, 9th -> 10th
+    assert shift_block_reason(-1, 2.0, False, 1500.0 / lim.gear_ratios[0], None, lim) is None
+    assert shift_block_reason(+1, top - 1, False, 1500.0 / lim.gear_ratios[-1], None, lim) is None
 
 
 def test_a_shift_request_is_repeated_until_exactly_the_ack_timeout():
