@@ -452,3 +452,22 @@ def test_a_bad_sample_is_bridged_only_while_it_is_at_most_the_hold_window_old(ag
     d.tick(vehicle_speed_kph=Reading(60.0, 0.0))
     d.tick(dt=age_s, vehicle_speed_kph=Reading(math.nan, age_s, _BAD))
     assert (d.mode is Mode.ACTIVE) is held
+
+
+def test_a_soft_handback_completes_only_once_the_offset_is_within_eps_of_the_driver():
+    # offset 2e-9 %-pt ramped back at exactly 1e-9 per call (a 2^-30 s step and a rate of
+    # 1e-9 x 2^30 %/s: all exact): 1e-9 away is not yet "at the driver", 0 is
+    step_s = 2.0**-30
+    lim = Limits(rate_toward_pct_per_s=1e-9 / step_s)
+    d = Drive(limits=lim, dt=0.125, driver_demand_pct=0.0)
+    d.engage()
+    d.run(0.25, torque=2e-9)
+    assert d.state.torque_offset_pct == 2e-9
+    t, state = d.t, d.state
+    modes = []
+    for _ in range(2):
+        t += step_s
+        inp = make_inputs(t, driver_demand_pct=0.0, eco_enable=False)
+        state, _, _ = step(state, inp, PolicyProposal(2e-9, 0.0, 0, 99_999, t), lim)
+        modes.append(state.mode)
+    assert modes == [Mode.ACTIVE, Mode.PASSIVE]
