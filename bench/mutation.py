@@ -8,17 +8,19 @@
 
 Each mutant swaps one operator in the target modules (``<``↔``<=``, ``>``↔``>=``, ``==``↔``!=``,
 ``and``↔``or``, ``+``↔``-``; docstrings and type annotations untouched), is written into a copy
-of the ``controller`` package in a temporary directory that goes first on ``PYTHONPATH``, and
+of the ``controller`` package in a temporary directory that goes first on ``sys.path``, and
 the supervisor's tests run against it (``pytest -x``: the first failure kills it; a mutant that
 cannot even be imported counts as killed). The tests run in two tiers: the example tests
 (``FAST_TESTS``, seconds) on every mutant, and the Hypothesis fuzz file (``SLOW_TESTS``, about
 half a minute) only on the mutants the first tier leaves alive, so a survivor has met every test
 that exercises the supervisor. Hypothesis runs derandomised and without its example database,
 so a run is reproducible and no mutant's failing example is stored in the tree. Before the
-mutants, the unmutated source (unparsed the same way) must pass. Survivors are listed with file,
-line and the mutated source line; docs/safety.md says why each remaining one is equivalent. Writes
-``OUT/mutation.json``. Targets: the supervisor (the single module ``controller/supervisor.py``
-or the package ``controller/supervisor/``, whichever exists) and ``controller/actuation.py``.
+mutants, a traced run maps each example test to the target lines it executes (a mutant runs only
+the tests that execute its line), and the unmutated source (unparsed the same way) must pass.
+Survivors are listed with file, line and the mutated source line; docs/safety.md says why each
+remaining one is equivalent. Writes ``OUT/mutation.json`` and ``OUT/outcomes.jsonl``. Targets:
+the supervisor (the single module ``controller/supervisor.py`` or the package
+``controller/supervisor/``, whichever exists) and ``controller/actuation.py``.
 """
 
 from __future__ import annotations
