@@ -19,7 +19,7 @@ def _ci_test_command() -> str:
     lines = [
         ln.strip()
         for ln in (ROOT / ".ci" / "run").read_text().splitlines()
-        if "pytest" in ln and not ln.strip().startswith("#")
+        if "pip install" in ln and "pytest" in ln and not ln.strip().startswith("#")
     ]
     assert len(lines) == 1, lines
     return lines[0]

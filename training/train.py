@@ -317,7 +317,7 @@ def check_out_dir(out: Path, resume: bool, overwrite: bool, can_resume: bool = T
         )
 
 
-MIN_DRIVE_M = 100.0
+MIN_DRIVE_M = 10.0
 """A training or evaluation cycle must cover at least this distance: MPG (and so every gain
 the run reports and selects by) is undefined on a cycle that stands still."""
 

@@ -67,6 +67,10 @@ def use_cluster_token() -> None:
 def local_init_kwargs(num_cpus: int | None = None) -> dict[str, Any]:
     """``ray.init`` arguments of the embedded instance: loopback only, no dashboard."""
     kw: dict[str, Any] = {
+        # "local": always a new instance; without it ray.init() joins a cluster that
+        # `ray start` left on this machine (/tmp/ray/ray_current_cluster) and then refuses
+        # num_cpus
+        "address": "local",
         "include_dashboard": False,
         "_node_ip_address": "127.0.0.1",
         "logging_level": "warning",

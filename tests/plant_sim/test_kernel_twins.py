@@ -34,6 +34,7 @@ def test_torque_curves_on_the_grid_equal_the_breakpoint_curves():
     np.testing.assert_allclose(got_mot, EMAP.motoring_torque_nm(speeds), atol=1e-9)
 
 
+@settings(deadline=None)  # the first call compiles; a loaded host made it flaky
 @given(st.floats(-20.0, 5.0))
 def test_pedal_twin(accel):
     pm = PedalMap()

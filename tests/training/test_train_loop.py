@@ -234,5 +234,5 @@ def test_a_cycle_that_stands_still_is_refused_before_training(tmp_path, capsys):
     idle.write_text("time_s,speed_mps\n0,0\n10,0.5\n20,0\n")
     assert main(["--preset", "smoke", "--cycle", str(idle), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
-    assert "cycle idle covers 5 m in 20 s" in err and "at least 100 m" in err
+    assert "cycle idle covers 5 m in 20 s" in err and "at least 10 m" in err
     assert not (tmp_path / "r").exists()
