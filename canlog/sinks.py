@@ -123,7 +123,7 @@ class MessageFilesSink(Sink):
         self.fmt = fmt
         self.compression = compression
         self.use_dictionary = use_dictionary
-        self.bg = [_Background(), _Background()] if background else None
+        self.bg = [_Background(f"logdecode-writer{i}") for i in range(2)] if background else None
         self.lanes: dict[str, int] = {}
         self.writers: dict[str, object] = {}
         self.buffers: dict[str, list[MessageChunk]] = {}
@@ -227,10 +227,10 @@ class _Background:
     decoder; an error in the thread is raised on the next submit or at close.
     """
 
-    def __init__(self, depth: int = 3) -> None:
+    def __init__(self, name: str = "logdecode-writer", depth: int = 3) -> None:
         from concurrent.futures import ThreadPoolExecutor
 
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="logdecode-writer")
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix=name)
         self.pending: list = []
         self.depth = depth
 
