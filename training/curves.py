@@ -145,7 +145,9 @@ def plot_curves(csv_path: Path, png_path: Path, title: str = "") -> None:
     for ax in axes[1]:
         ax.set_xlabel("training cycle (0 = warm start)")
     fig.suptitle(title or csv_path.parent.name)
-    fig.tight_layout()
+    # fixed margins, not tight_layout: the trainer redraws this after every evaluation and
+    # tight_layout's text measuring was a third of each redraw (0.55 -> 0.37 s)
+    fig.subplots_adjust(left=0.08, right=0.98, top=0.92, bottom=0.08, hspace=0.12, wspace=0.25)
     png_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png_path, dpi=110)
     plt.close(fig)

@@ -88,7 +88,7 @@ def test_export_loads_in_the_controller_runtime(exported_run):
     pol = OnnxPolicy(policy)
     prov = pol.metadata["provenance"]
     assert prov["command"].startswith("ecoshift train ") and "--export" in prov["command"]
-    assert prov["seed"] == 3 and prov["preset"] == "cpu"
+    assert prov["seed"] == 3 and prov["preset"] == "smoke"
     assert prov["training_cycle_names"] == ["ftp_slice60"]
     assert prov["wall_time_s"] > 0
     best = load_checkpoint(out / "best.pt")
@@ -188,7 +188,7 @@ def test_progress_lines_come_before_the_warm_start_work(tmp_path, slice_csv, cap
     args = [a for a in tiny_args(slice_csv, tmp_path / "r", 0) if a != "--no-progress"]
     assert main(args) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip()]
-    assert lines[0].startswith(f"train {tmp_path / 'r'}: preset cpu") and "warm start" in lines[0]
+    assert lines[0].startswith(f"train {tmp_path / 'r'}: preset smoke") and "warm start" in lines[0]
     assert lines[1].startswith("baseline on ftp_slice60: MPG ")
     assert "4 trucks x 600 steps" in lines[1]
     assert lines[2].startswith("warm start: 2400 baseline transitions")

@@ -17,9 +17,12 @@ def write_slice(path: Path, seconds: float = 60.0) -> Path:
 
 
 def tiny_args(cycle_csv: Path, out: Path, cycles: int, *extra: str) -> list[str]:
+    """A run of seconds: the smoke preset's tiny networks (32x32, the same code paths as the
+    cpu preset's 256-wide ones at a quarter of the cost), the cpu preset's 1 s gear decisions,
+    4 trucks, an update every 40 steps."""
     return [
-        "--preset", "cpu", "--reward", "A", "--seed", "3", "--out", str(out),
+        "--preset", "smoke", "--reward", "A", "--seed", "3", "--out", str(out),
         "--cycles", str(cycles), "--cycle", str(cycle_csv), "--num-envs", "4",
         "--env-steps-per-update", "40", "--critic-warmup-updates", "5", "--bc-steps", "30",
-        "--threads", "1", "--no-progress", *extra,
+        "--gear-decision-steps", "10", "--threads", "1", "--no-progress", *extra,
     ]  # fmt: skip
