@@ -92,3 +92,14 @@ def test_every_repository_path_the_docs_name_exists():
             if not inside or not (ROOT / rel).exists():  # outside the checkout = missing in CI
                 missing.append(f"{doc.relative_to(ROOT)}: {rel}")
     assert not missing, missing
+
+
+def test_the_suite_schedule_names_existing_files():
+    """tests/conftest.py's HEAVY_FIRST orders the two xdist workers' files; a renamed file would
+    silently drop out of it and end up last again."""
+    from conftest import HEAVY_FIRST
+
+    root = Path(__file__).resolve().parent
+    missing = [name for name in HEAVY_FIRST if not (root / name).is_file()]
+    assert not missing
+    assert len(set(HEAVY_FIRST)) == len(HEAVY_FIRST)
