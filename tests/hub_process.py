@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -37,3 +38,19 @@ def stop_process(proc: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(5)
+
+
+def stop_can_logger(logger: subprocess.Popen, hub: subprocess.Popen) -> None:
+    """Stop python-can's ``can.logger`` on ``hub``: SIGINT, and it closes its file and exits.
+
+    On a loaded CI host it was seen still inside its receive loop 20 s after the SIGINT (twice
+    in one suite run, never alone). Then the hub goes first: the logger's ``recv`` ends with
+    WebsocketClosed, and its ``finally`` closes the log file all the same, so the frames it
+    recorded are kept either way.
+    """
+    logger.send_signal(signal.SIGINT)
+    try:
+        logger.wait(20)
+    except subprocess.TimeoutExpired:
+        stop_process(hub)
+        logger.wait(20)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import pkgutil
 import re
 import subprocess
@@ -97,9 +97,11 @@ def test_every_repository_path_the_docs_name_exists():
 def test_the_suite_schedule_names_existing_files():
     """tests/conftest.py's HEAVY_FIRST orders the two xdist workers' files; a renamed file would
     silently drop out of it and end up last again."""
-    from conftest import HEAVY_FIRST
-
     root = Path(__file__).resolve().parent
+    spec = importlib.util.spec_from_file_location("suite_conftest", root / "conftest.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    HEAVY_FIRST = module.HEAVY_FIRST
     missing = [name for name in HEAVY_FIRST if not (root / name).is_file()]
     assert not missing
     assert len(set(HEAVY_FIRST)) == len(HEAVY_FIRST)

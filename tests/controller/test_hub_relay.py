@@ -3,6 +3,8 @@ interoperation with the stock client and the stock server (same wire protocol)."
 
 from __future__ import annotations
 
+import time
+
 import can
 import pytest
 
@@ -12,8 +14,32 @@ from controller.hub import Hub
 OWN = {"can_id": 0x27, "can_mask": 0xFF, "extended": True}
 
 
+PROBE = 0x18FFFE27
+
+
 def _group(n: int) -> list[can.Message]:
     return [can.Message(arbitration_id=0x18FF0027 | i << 8, data=bytes([i] * 8)) for i in range(n)]
+
+
+def _subscribed(tx, *clients) -> None:
+    """Wait until the hub delivers to every client. A client is served from when the hub has
+    read its bus request, a moment after its connection opened (longer on a loaded host):
+    probes go out until each client has one, then every client is drained of them."""
+    deadline = time.monotonic() + 20
+    waiting = list(clients)
+    while waiting:
+        assert time.monotonic() < deadline, "a client never received the hub's frames"
+        tx.send(can.Message(arbitration_id=PROBE, data=b"probe"))
+        waiting = [c for c in waiting if not _got_probe(c, 0.2)]
+    for c in clients:
+        while _got_probe(c, 0.3):
+            pass
+
+
+def _got_probe(bus, timeout: float) -> bool:
+    m = bus.recv(timeout)
+    assert m is None or m.arbitration_id == PROBE, m
+    return m is not None
 
 
 @pytest.mark.parametrize("stock", [False, True], ids=["relay", "stock"])
@@ -24,6 +50,7 @@ def test_group_arrives_in_order_filtered_and_readable_by_the_stock_client(stock)
         open_bus("remote", hub.url, can_filters=[OWN]) as rx,
         can.Bus(interface="remote", channel=hub.url) as raw,
     ):
+        _subscribed(tx, rx, raw)
         foreign = can.Message(arbitration_id=0x18FF0011, data=b"x")
         tx.send_group([*_group(20), foreign])
         got = [rx.recv(2.0) for _ in range(20)]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -18,6 +17,7 @@ from closed_loop_helpers import (
     start_controller,
     write_short_cycle,
 )
+from hub_process import start_hub_process, stop_can_logger, stop_process
 
 from controller.codec import Codec
 
@@ -66,7 +66,15 @@ def test_refused_policy_keeps_the_controller_passive(hub_url, tmp_path):
     assert metrics(plant)["collisions"] == 0
 
 
-def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, tmp_path):
+def test_can_logger_records_and_can_player_replays_into_the_controller(tmp_path):
+    hub, hub_url = start_hub_process()
+    try:
+        _record_and_replay(hub, hub_url, tmp_path)
+    finally:
+        stop_process(hub)
+
+
+def _record_and_replay(hub, hub_url: str, tmp_path) -> None:
     cycle = str(write_short_cycle(tmp_path / "short.csv"))
     log = tmp_path / "bus.log"
     logger = subprocess.Popen(
@@ -82,13 +90,10 @@ def test_can_logger_records_and_can_player_replays_into_the_controller(hub_url, 
     ctl = start_controller(hub_url, "baseline", tmp_path / "ctl.json")
     run_plant(hub_url, cycle, tmp_path / "plant.json", "--wait-for-controller", "30")
     ctl.communicate(timeout=60)
-    logger.send_signal(signal.SIGINT)
-    logger.wait(10)
+    stop_can_logger(logger, hub)
     frames = list(can.LogReader(str(log)))
     assert len(frames) > 600 * 10
     # replay the recorded plant frames into a fresh controller (on a fresh hub) at recorded timing
-    from hub_process import start_hub_process, stop_process
-
     hub2, url2 = start_hub_process()
     try:
         # --idle-exit counts from start-up too: leave room for can.player's start-up

@@ -21,9 +21,11 @@ ROWS = [
     Row("fault-free"),
     Row("drop 0.01", ("drop:p=0.01",)),
     Row("bitflip 0.05 (commands)", (f"bitflip:p=0.05,ids={CMDS}",)),
-    # a burst every 4 s of wall time: however slowly a loaded host starts the controller, some
-    # bursts find it ACTIVE (the driver re-presses the eco switch after each hand-back)
-    Row("outage 300 ms", ("outage:duration_ms=300,every_ms=4000,start_ms=3000",)),
+    # a burst every second of wall time from the plant's first frame: on a quiet host the 60 s
+    # drive takes ~3 s of wall time after a controller start-up of ~2 s (one burst every 4 s
+    # missed it), on a loaded one it takes longer and meets more bursts; either way some find
+    # the controller ACTIVE (the driver re-presses the eco switch after each hand-back)
+    Row("outage 300 ms", ("outage:duration_ms=300,every_ms=1000,start_ms=1000",)),
     Row("controller killed + restarted", event="kill_controller", event_after_periods=100),
 ]
 

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from hub_process import start_hub_process, stop_process
+from hub_process import start_hub_process, stop_can_logger, stop_process
 from offline_helpers import drivable_policy, write_short_cycle
 
 from controller.actuation import engine_to_wheel_torque
@@ -65,8 +64,7 @@ def drive(tmp_path_factory):
                 str(policy), [str(cycle)], [SEED], tmp / "logs", "remote", url, progress=False
             )
         finally:
-            logger.send_signal(signal.SIGINT)
-            logger.wait(20)
+            stop_can_logger(logger, hub)
     finally:
         stop_process(hub)
     return {
