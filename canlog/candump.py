@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from canlog import cparse
 from canlog.frames import (
     KIND_DATA,
     KIND_ERROR,
@@ -121,15 +122,30 @@ def parse_chunk(buf: bytes, path: str = "<log>", first_line: int = 1) -> FrameBa
     Lines are grouped by (length, offset of ``#``); inside a group every field sits at the same
     column, so a group is one 2-D block parsed with column operations. Lines that do not fit
     their group's template go to :func:`parse_line` one by one.
+
+    First, though, the C kernel of :mod:`canlog.cparse` (when it is available) parses the
+    plain lines; a chunk of only such lines is done there, otherwise the groups it parsed
+    whole are kept and the rest goes the way described, so the result is the same either way.
     """
     text = np.frombuffer(buf, np.uint8)
+    pre = cparse.parse(text) if text.shape[0] else None
+    if pre is not None and pre.rejected == 0:
+        return cparse.whole_batch(pre, len(buf))
     uniform = _uniform_parse(text)
     if uniform is not None:
         uniform.source_bytes = len(buf)
         return uniform
     starts, ends = split_lines(text)
     nlines = starts.shape[0]
-    out = _Columns(nlines)
+    if pre is not None and pre.nlines == nlines:
+        # the C kernel's columns (zeros on the lines it left): the groups it parsed whole
+        # are taken as they are, the others are parsed below as without it
+        out = _Columns(nlines, allocate=False)
+        out.ts, out.ids, out.ext, out.dlen = pre.ts, pre.ids, pre.ext, pre.dlen
+        out.kind, out.chan, out.data = pre.kind, pre.chan, pre.data
+    else:
+        pre = None
+        out = _Columns(nlines)
     fast = np.zeros(nlines, bool)
     bulk_bad = np.zeros(nlines, bool)
     bad_blocks: list[BadBlock] = []
@@ -156,6 +172,11 @@ def parse_chunk(buf: bytes, path: str = "<log>", first_line: int = 1) -> FrameBa
             counts = np.bincount(key[cand])
             for k in np.flatnonzero(counts).tolist():
                 rows = np.flatnonzero(cand & (key == k))
+                if pre is not None:
+                    done = cparse.adopt_group(pre, rows, channels)
+                    if done is not None:
+                        fast[done] = True
+                        continue
                 length, h = divmod(k, 128)
                 block = _gather_rows(text, starts[rows], length)
                 ok = _parse_block(block, h, out, rows, channels)
