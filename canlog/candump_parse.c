@@ -118,6 +118,39 @@ static inline uint32_t hex16(const uint8_t *q, uint64_t *pairs) {
 #endif
 }
 
+/* How many decimal digits start q (at most limit + 1 counted); reads q[0:16 + limit]. */
+static inline int count_digits(const uint8_t *q, int limit) {
+    int k = 0;
+#ifdef __SSE2__
+    __m128i d = _mm_sub_epi8(_mm_loadu_si128((const __m128i *)q), _mm_set1_epi8('0'));
+    uint32_t m = ~(uint32_t)_mm_movemask_epi8(_mm_cmpeq_epi8(_mm_min_epu8(d, _mm_set1_epi8(9)), d));
+    if (m & 0xFFFFu) return __builtin_ctz(m);
+    k = 16;
+#endif
+    while (k <= limit && (unsigned)(q[k] - '0') < 10) k++;
+    return k;
+}
+
+/* Length of the interface name at q: bytes up to the first control byte, space, DEL or
+ * above, or '#' (at most MAXNAME + 1 counted). */
+static inline int name_length(const uint8_t *q) {
+    int k = 0;
+#ifdef __SSE2__
+    for (; k <= MAXNAME; k += 16) {
+        __m128i x = _mm_loadu_si128((const __m128i *)(q + k));
+        __m128i low = _mm_cmpeq_epi8(_mm_min_epu8(x, _mm_set1_epi8(0x20)), x);
+        __m128i high = _mm_cmpeq_epi8(_mm_max_epu8(x, _mm_set1_epi8(0x7f)), x);
+        __m128i hash = _mm_cmpeq_epi8(x, _mm_set1_epi8('#'));
+        uint32_t m = (uint32_t)_mm_movemask_epi8(_mm_or_si128(_mm_or_si128(low, high), hash));
+        if (m) return k + __builtin_ctz(m);
+    }
+    return k;
+#else
+    while (k <= MAXNAME && q[k] > 0x20 && q[k] < 0x7f && q[k] != '#') k++;
+    return k;
+#endif
+}
+
 int ecoshift_cparse_abi(void) { return 1; }
 
 int64_t ecoshift_count_lines(const uint8_t *t, int64_t n) {
@@ -146,26 +179,21 @@ static inline int parse_one(const uint8_t *p, int64_t avail, double *ts, uint32_
                             uint8_t *ext, uint8_t *dlen, uint8_t *kind, uint8_t *data,
                             Line *ln) {
     if (p[0] != '(') return 0;
-    int64_t j = 1;
-    while ((unsigned)(p[j] - '0') < 10 && j < 20) j++;
-    int ni = (int)(j - 1);
+    int ni = count_digits(p + 1, 18);
+    int64_t j = 1 + ni;
     if (ni == 0 || p[j] != '.') return 0;
     int64_t dot = j++;
-    while ((unsigned)(p[j] - '0') < 10 && j < 40) j++;
-    int nf = (int)(j - dot - 1);
+    int nf = count_digits(p + j, 18);
+    j += nf;
     if (nf == 0 || ni + nf > 18 || p[j] != ')' || p[j + 1] != ' ') return 0;
     uint64_t whole = digits(p + 1, ni) * P10I[nf] + digits(p + dot + 1, nf);
     if (whole >= (1ULL << 53)) return 0;
     int64_t close = j;
     j += 2;
     int64_t is = j;
-    while (p[j] != ' ') {
-        uint8_t c = p[j];
-        if (c <= 0x20 || c >= 0x7f || c == '#' || j - is >= MAXNAME) return 0;
-        j++;
-    }
-    int64_t il = j - is;
-    if (il == 0) return 0;
+    int64_t il = name_length(p + j);
+    j += il;
+    if (il == 0 || il > MAXNAME || p[j] != ' ') return 0;
     j++;
     /* ID: 3 or 8 hex digits, then '#' (no branch on the width but the checks) */
     const uint8_t *q = p + j;

@@ -18,7 +18,8 @@ from canlog.sources import text_chunks
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(
-    cparse.library() is None, reason="no C compiler: only the numpy path exists here"
+    cparse.library() is None,
+    reason="C parser off (ECOSHIFT_NO_C_PARSE) or no compiler: numpy path only",
 )
 
 COLUMNS = ("timestamp_s", "can_id", "is_extended", "length", "data", "kind", "channel")
