@@ -78,6 +78,7 @@ def _build() -> Path:
         res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if res.returncode != 0:
             raise RuntimeError(f"`{' '.join(cmd)}` failed: {res.stderr.strip()[:500]}")
+        os.chmod(tmp, 0o755)  # mkstemp's 0600 would hide it from others sharing the cache
         os.replace(tmp, lib)
     finally:
         if os.path.exists(tmp):
