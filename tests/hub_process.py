@@ -52,5 +52,11 @@ def stop_can_logger(logger: subprocess.Popen, hub: subprocess.Popen) -> None:
     try:
         logger.wait(20)
     except subprocess.TimeoutExpired:
+        try:  # for the record: what the logger's signal state was (-s or a failure shows it)
+            with open(f"/proc/{logger.pid}/status", encoding="ascii") as f:
+                state = [ln for ln in f.read().splitlines() if ln.startswith(("State", "Sig"))]
+            print(f"can.logger still running 20 s after SIGINT: {state}", file=sys.stderr)
+        except OSError:
+            pass
         stop_process(hub)
         logger.wait(20)
