@@ -119,6 +119,8 @@ class FuzzResult:
     log_garbled: int = 0
     decoder: dict = field(default_factory=dict)
     wall_s: float = 0.0
+    extra_triggers: int = 0
+    """Junk frames the controller took for triggers (mutated CCVS1 copies): cycles of its own."""
 
     def failures(self) -> list[str]:
         out = []
@@ -130,6 +132,11 @@ class FuzzResult:
             out.append("not every cycle was checked against the envelope")
         if self.over_period:
             out.append(f"{self.over_period} cycles over the control period")
+        if self.cycles != self.periods + self.extra_triggers:
+            out.append(
+                f"{self.cycles} controller cycles for {self.periods + self.extra_triggers} "
+                f"triggers ({self.periods} periods + {self.extra_triggers} in the junk)"
+            )
         if self.stale_handed_back < self.stale_entered_active:
             out.append(
                 f"stayed ACTIVE on stale inputs in "
@@ -170,6 +177,14 @@ def _burst(codec, enc, out, k: int, stale: bool) -> list[tuple[str, int, bytes]]
             data = enc.encode(name, out)
         frames.append((name, codec[name].frame_id, data))
     return frames
+
+
+def _is_trigger(codec, msg: can.Message) -> bool:
+    """Whether the controller takes ``msg`` for a trigger: it decodes as CCVS1 (the rule of
+    ``controller.bus_inputs.BusInputs.ingest``; the fuzzer never uses the controller's address
+    and its TP frames are not CCVS1)."""
+    d = codec.decode(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+    return d is not None and d.message.layout.name == "CCVS1"
 
 
 def _garble(line: str, rng: random.Random) -> str:
@@ -224,6 +239,7 @@ def run_process_fuzz(
     records = garbled = 0
     modes: list[int] = []
     windows: list[int] = []
+    extra_triggers = 0
     t_start = time.monotonic()
     bar = None
     if progress:
@@ -262,8 +278,11 @@ def run_process_fuzz(
                 msgs = [can.Message(arbitration_id=i, data=d) for i, d in real]
                 trigger = msgs.pop()  # CCVS1 last, as the plant sends it
                 added = min(junk_per_period, n_fuzzed - sent_fuzz)
+                triggers = 1  # the period's CCVS1 ...
                 for _ in range(added):
-                    msgs.insert(fuzzer.rng.randrange(len(msgs) + 1), fuzzer.frame(pool))
+                    junk = fuzzer.frame(pool)
+                    triggers += _is_trigger(codec, junk)  # ... and any junk that is one too
+                    msgs.insert(fuzzer.rng.randrange(len(msgs) + 1), junk)
                     sent_fuzz += 1
                 msgs.append(trigger)
                 t_log = 1.7e9 + k * 0.1
@@ -277,9 +296,13 @@ def run_process_fuzz(
                         garbled += 1
                     log.write(line + "\n")
                 sent_real += len(real)
-                # lockstep: wait for this period's EcoStatus, keep its TSC1
+                # lockstep: wait for this period's EcoStatus, keep its TSC1. The controller
+                # answers every frame it decodes as CCVS1: a mutated copy of the trigger (its
+                # priority or a data bit changed) is one more control cycle, so one more
+                # EcoStatus before the answer to the real trigger, which comes last
                 torque = None
                 mode = None
+                answers = 0
                 deadline = time.monotonic() + 0.5
                 while time.monotonic() < deadline:
                     m = bus.recv(max(0.0, deadline - time.monotonic()))
@@ -287,11 +310,15 @@ def run_process_fuzz(
                         break
                     if m.arbitration_id == tsc1_id and len(m.data) == 8:
                         d = codec.decode(m.arbitration_id, bytes(m.data))
+                        torque = None
                         if d is not None and d["EngOverrideCtrlMode"] == 2:
                             torque = d["EngRqedTorque_TorqueLimit"]
                     elif m.arbitration_id == status_id and len(m.data) == 8:
                         mode = m.data[0] & 0x0F
-                        break
+                        answers += 1
+                        if answers >= triggers:
+                            break
+                extra_triggers += triggers - 1
                 modes.append(-1 if mode is None else mode)
                 cmd = ActuatorCommand(
                     engine_torque_request_nm=None
@@ -340,6 +367,7 @@ def run_process_fuzz(
         stale_entered_active=entered,
         stale_handed_back=len(handback),
         handback_periods=handback,
+        extra_triggers=extra_triggers,
         kinds=dict(sorted(fuzzer.kinds.items())),
         log_records=records,
         log_garbled=garbled,

@@ -15,6 +15,7 @@ def test_fuzzed_frames_through_the_controller_process_and_the_decoder(tmp_path):
     assert r.controller_exit == 0, r.controller_stderr_tail
     assert "Traceback" not in r.controller_stderr_tail
     assert r.envelope_checked >= r.cycles >= r.periods > 150  # every cycle was checked ...
+    assert r.cycles == r.periods + r.extra_triggers  # one per trigger, mutated CCVS1 included
     assert r.envelope_violations == 0  # ... and none left the envelope
     assert r.active_cycles > 0  # the envelope was exercised in ACTIVE, not only PASSIVE
     assert r.stale_entered_active >= 1 and r.stale_handed_back == r.stale_entered_active
