@@ -1,6 +1,6 @@
 """Draw docs/img/control_period_dataflow.png: one control period of the controller.
 
-    python docs/img/make_dataflow.py
+python docs/img/make_dataflow.py
 """
 
 from __future__ import annotations

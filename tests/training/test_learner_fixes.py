@@ -98,9 +98,7 @@ def test_gear_kl_and_nll_average_over_states_with_a_choice_only():
     torch.testing.assert_close(out.kl_gear, kl3)
     torch.testing.assert_close(out.nll_gear, -(log_t[3].exp() * log_o[3]).sum())
     everywhere = losses.m_step(**kw)  # the old normalisation: all states
-    torch.testing.assert_close(
-        everywhere.kl_gear, losses.categorical_kl(log_t, log_o).mean()
-    )
+    torch.testing.assert_close(everywhere.kl_gear, losses.categorical_kl(log_t, log_o).mean())
 
 
 def _fill(replay: SequenceReplay, steps: int, reward: float) -> None:
