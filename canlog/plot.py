@@ -147,7 +147,7 @@ def plot_signals(
         else:
             ax.set_ylabel(f"{group[0].signal}\n[{unit}]" if unit else f"{group[0].signal}\n[-]")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        _legend(ax)
     axes[-1, 0].set_xlabel("time since first frame [s]")
     if title:
         fig.suptitle(title)
@@ -161,3 +161,19 @@ def plot_signals(
             "every value of " + ", ".join(r.label for r in refs) + " is not available / error"
         )
     return out
+
+
+LEGEND_MAX = 10
+"""Legend entries per panel: a log with frames from hundreds of source addresses (one line
+each) would otherwise get a legend taller than the figure."""
+
+
+def _legend(ax) -> None:
+    handles, labels = ax.get_legend_handles_labels()
+    if len(handles) > LEGEND_MAX:
+        from matplotlib.lines import Line2D
+
+        more = len(handles) - (LEGEND_MAX - 1)
+        handles = [*handles[: LEGEND_MAX - 1], Line2D([], [], ls="none")]
+        labels = [*labels[: LEGEND_MAX - 1], f"... and {more} more lines"]
+    ax.legend(handles, labels, loc="upper right", fontsize=8)

@@ -156,3 +156,23 @@ def test_synth_writer_is_byte_identical_to_python_can(tmp_path, project_layouts)
     path = tmp_path / "pc.log"
     write_log(path, to_messages(batch))
     assert path.read_bytes() == synth.candump_bytes(batch)
+
+
+def test_plot_legend_keeps_to_ten_entries_for_many_source_addresses() -> None:
+    """A fuzzed or busy log has one line per source address: the legend names the first nine
+    and counts the rest, instead of growing taller than the figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from canlog.plot import LEGEND_MAX, _legend
+
+    fig, ax = plt.subplots()
+    for sa in range(30):
+        ax.plot([0, 1], [sa, sa], label=f"EEC1.EngSpeed SA 0x{sa:02X}")
+    _legend(ax)
+    texts = [t.get_text() for t in ax.get_legend().get_texts()]
+    plt.close(fig)
+    assert len(texts) == LEGEND_MAX
+    assert texts[0] == "EEC1.EngSpeed SA 0x00" and texts[-1] == "... and 21 more lines"
