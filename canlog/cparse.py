@@ -18,7 +18,6 @@ import ctypes
 import hashlib
 import logging
 import os
-import shutil
 import subprocess
 import tempfile
 import threading
@@ -26,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from controller.c_compiler import find_compiler
 
 _SOURCE = Path(__file__).with_name("candump_parse.c")
 #: No -ffast-math (timestamps must be the correctly rounded quotient), no -march=native (a
@@ -47,23 +48,11 @@ def disabled() -> bool:
     return os.environ.get("ECOSHIFT_NO_C_PARSE", "") not in ("", "0")
 
 
-def _compiler() -> str | None:
-    """``$CC`` if set, else the first of cc, gcc, clang on PATH (as controller.c_runtime)."""
-    cand = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
-    for c in cand:
-        path = shutil.which(c)
-        if path:
-            return path
-    return None
-
-
 def _build() -> Path:
     """The cached library's path, compiling it first if needed (raises on any failure)."""
     from canlog.dbcload import cache_dir
 
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler (tried $CC, cc, gcc, clang)")
+    cc = find_compiler()  # CompilerMissing: the numpy path (see library())
     src = _SOURCE.read_bytes()
     key = hashlib.sha256(src + b"\0" + cc.encode() + b"\0" + " ".join(CFLAGS).encode())
     out_dir = cache_dir()

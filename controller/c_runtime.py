@@ -26,7 +26,6 @@ import functools
 import hashlib
 import math
 import os
-import shutil
 import subprocess
 import tempfile
 from pathlib import Path
@@ -34,16 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from controller import c_export
+from controller.c_compiler import CompilerMissing, find_compiler
 from controller.policy import GEAR_COMMANDS, OnnxPolicy, PolicyAction, PolicyError
 
 SHARED_FLAGS = (*c_export.CFLAGS_CHECK, "-fPIC", "-shared")
 """The strict set plus a shared object: the portable build (what an ECU toolchain would get)."""
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _GEAR_CMDS = np.asarray(GEAR_COMMANDS, np.int8)
-
-
-class CompilerMissing(RuntimeError):
-    """No C compiler found (``$CC``, ``cc``, ``gcc``, ``clang``)."""
 
 
 class BuildError(RuntimeError):
@@ -57,16 +53,6 @@ class _Dist(ctypes.Structure):
         ("gear_logits", ctypes.c_float * 3),
         ("gear_probs", ctypes.c_float * 3),
     ]
-
-
-def find_compiler() -> str:
-    """``$CC`` if set, else the first of cc, gcc, clang on PATH."""
-    cand = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
-    for c in cand:
-        path = shutil.which(c)
-        if path:
-            return path
-    raise CompilerMissing(f"no C compiler found (tried {', '.join(cand)}; set $CC)")
 
 
 @functools.lru_cache(maxsize=4)
